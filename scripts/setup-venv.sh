@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# Create (or refresh) the project's virtual environment in .venv.
+#
+# Idempotent: a stamp file records the hash of pyproject.toml + constraints.txt, and the
+# install step is skipped while it matches. torch is installed first and pinned by
+# constraints.txt on every pip call, so pip never swaps in another (multi-GB CUDA) build.
+#
+# Environment: PYTHON (interpreter used to create the venv, default python3),
+#              VENV (location, default <repo>/.venv), EXTRAS (default dev,example).
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+PYTHON="${PYTHON:-python3}"
+VENV="${VENV:-$ROOT/.venv}"
+EXTRAS="${EXTRAS:-dev,example}"
+CONSTRAINTS="$ROOT/constraints.txt"
+STAMP="$VENV/.graphkan-setup.stamp"
+
+if [[ ! -x "$VENV/bin/python" ]]; then
+    echo "setup-venv: creating $VENV with $("$PYTHON" --version 2>&1)"
+    "$PYTHON" -m venv "$VENV"
+fi
+PY="$VENV/bin/python"
+
+want="$(cat "$ROOT/pyproject.toml" "$CONSTRAINTS" | sha256sum | cut -d' ' -f1) extras=$EXTRAS"
+if [[ -f "$STAMP" && "$(cat "$STAMP")" == "$want" ]] && "$PY" -c "import graphkan" 2>/dev/null
+then
+    echo "setup-venv: $VENV is up to date"
+    exit 0
+fi
+
+pip_install() {
+    "$PY" -m pip install --disable-pip-version-check --quiet -c "$CONSTRAINTS" "$@"
+}
+
+# torch first, on its own: everything after it then sees the pin already satisfied.
+torch_pin="$(grep -E '^torch==' "$CONSTRAINTS" | head -n1)"
+if ! "$PY" -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '${torch_pin#torch==}')" \
+    2>/dev/null; then
+    echo "setup-venv: installing $torch_pin"
+    pip_install "$torch_pin"
+fi
+
+echo "setup-venv: installing graphkan (editable) with extras [$EXTRAS]"
+pip_install -e ".[${EXTRAS}]"
+
+echo "$want" > "$STAMP"
+echo "setup-venv: done ($("$PY" -c 'import torch, torch_geometric as g; print("torch", torch.__version__, "/ torch-geometric", g.__version__)' 2>/dev/null))"
