@@ -24,14 +24,22 @@ fi
 PY="$VENV/bin/python"
 
 want="$(cat "$ROOT/pyproject.toml" "$CONSTRAINTS" | sha256sum | cut -d' ' -f1) extras=$EXTRAS"
-if [[ -f "$STAMP" && "$(cat "$STAMP")" == "$want" ]] && "$PY" -c "import graphkan" 2>/dev/null
+if [[ -f "$STAMP" && "$(cat "$STAMP")" == "$want" ]] && "$PY" -c "import graphkan, torch_geometric" 2>/dev/null
 then
     echo "setup-venv: $VENV is up to date"
     exit 0
 fi
 
 pip_install() {
-    "$PY" -m pip install --disable-pip-version-check --quiet -c "$CONSTRAINTS" "$@"
+    # Drop the "Location ... is ignored" noise that local mirror entries in some machines' pip
+    # configuration print for every package; keep pip's own exit status.
+    local rc
+    set +e
+    { "$PY" -m pip install --disable-pip-version-check --quiet -c "$CONSTRAINTS" "$@" 2>&1 1>&3 \
+        | grep -v "^WARNING: Location 'file:" >&2; } 3>&1
+    rc=${PIPESTATUS[0]}
+    set -e
+    return "$rc"
 }
 
 # torch first, on its own: everything after it then sees the pin already satisfied.
