@@ -1,0 +1,180 @@
+"""``evaluate``: MPJPE / PA-MPJPE per action (paper layout), PCK / AUC, per clip."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+HELP = "Evaluate a checkpoint: MPJPE/PA-MPJPE per action and overall, PCK/AUC, per clip."
+
+#: Human3.6M actions in the paper's column order, with the paper's abbreviations.
+H36M_ACTIONS = (
+    ("Directions", "Dire."), ("Discussion", "Disc."), ("Eating", "Eat"),
+    ("Greeting", "Greet"), ("Phoning", "Phone"), ("Photo", "Photo"), ("Posing", "Pose"),
+    ("Purchases", "Purch."), ("Sitting", "Sit"), ("SittingDown", "SitD."),
+    ("Smoking", "Smoke"), ("Waiting", "Wait"), ("WalkDog", "WalkD."), ("Walking", "Walk"),
+    ("WalkTogether", "WalkT."),
+)  # fmt: skip
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--checkpoint",
+        required=True,
+        metavar="PATH",
+        help="checkpoint file, or a run folder (its best.pt is used)",
+    )
+    parser.add_argument(
+        "--dataset",
+        default=None,
+        help="dataset for load_sequences: embedded, h36m, h36m-cpn, 3dhp, "
+        "custom (default: the one the checkpoint was trained on)",
+    )
+    parser.add_argument("--split", default="test", help="split to evaluate")
+    parser.add_argument("--root", default=None, help="dataset root folder / file")
+    parser.add_argument(
+        "--flip-test",
+        default=None,
+        action=argparse.BooleanOptionalAction,
+        help="test-time flip averaging (default: as in training)",
+    )
+    parser.add_argument("--batch-size", type=int, default=1024, help="inference batch size")
+    parser.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="output folder (default: <run>/eval-<dataset>-<split>)",
+    )
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+
+
+def _columns(per_action: dict[str, Any]) -> list[tuple[str, str]]:
+    known = dict(H36M_ACTIONS)
+    if set(per_action) <= set(known):
+        return [(a, abbr) for a, abbr in H36M_ACTIONS if a in per_action]
+    return [(a, a) for a in sorted(per_action)]
+
+
+def format_markdown(results: dict[str, Any], title: str) -> str:
+    """The paper's layout: one row per protocol, one column per action, then the average."""
+    cols = _columns(results["per_action"])
+    head = "| Protocol | " + " | ".join(abbr for _, abbr in cols) + " | Avg. |"
+    sep = "|---|" + "---|" * (len(cols) + 1)
+    rows = []
+    for key, label in (("mpjpe", "#1 MPJPE (mm)"), ("pa_mpjpe", "#2 PA-MPJPE (mm)")):
+        vals = " | ".join(f"{results['per_action'][a][key]:.1f}" for a, _ in cols)
+        rows.append(f"| {label} | {vals} | {results[key]:.1f} |")
+    lines = [
+        f"### {title}",
+        "",
+        head,
+        sep,
+        *rows,
+        "",
+        f"Frames: {results['num_frames']}. MPJPE is frame-weighted within each action, "
+        f"then averaged over the {len(cols)} actions (plain frame mean: "
+        f"{results['mpjpe_frames']:.1f} mm). PCK@150mm {results['pck']:.1f} %, "
+        f"AUC (31 thresholds, 0-150 mm) {results['auc']:.1f} %.",
+        "",
+    ]
+    if "per_clip" in results:
+        lines += [
+            "| clip | action | frames | MPJPE (mm) | PA-MPJPE (mm) |",
+            "|---|---|---|---|---|",
+        ]
+        for clip, v in results["per_clip"].items():
+            lines.append(
+                f"| {clip} | {v.get('action', '')} | {v['frames']} | "
+                f"{v['mpjpe']:.1f} | {v['pa_mpjpe']:.1f} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def run_evaluation(
+    checkpoint: str | Path,
+    dataset: str | None = None,
+    split: str = "test",
+    root: str | None = None,
+    flip_test: bool | None = None,
+    batch_size: int = 1024,
+) -> tuple[dict[str, Any], Any]:
+    """Predict and score one split; returns (results, config)."""
+    import numpy as np
+
+    from examples.pose3d.datasets import load_sequences
+    from examples.pose3d.metrics import evaluate_poses
+    from examples.pose3d.skeleton import get_skeleton
+    from examples.pose3d.trainer import FrameSet, load_trained_model, predict
+
+    model, config, state = load_trained_model(checkpoint)
+    dataset = dataset or config.dataset
+    root = root if root is not None else (config.data_root if dataset == config.dataset else None)
+    sequences = load_sequences(dataset, split, num_joints=config.num_joints, root=root)
+    frames = FrameSet.from_sequences(sequences)
+    if frames.targets is None:
+        raise ValueError(f"{dataset}/{split} has no 3D ground truth: use `infer` instead")
+    if frames.inputs.shape[1] != config.num_joints:
+        raise ValueError(
+            f"{dataset}/{split} has {frames.inputs.shape[1]} joints but the model "
+            f"was trained with {config.num_joints}"
+        )
+    flip = config.flip_test if flip_test is None else flip_test
+    t0 = time.perf_counter()
+    pred = predict(model, frames.inputs, get_skeleton(config.num_joints), flip, batch_size)
+    infer_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    clips = frames.clips if dataset in ("embedded", "custom") else None
+    results = evaluate_poses(pred, frames.targets, frames.actions, clips)
+    metric_s = time.perf_counter() - t1
+    if clips is not None:
+        first_action = {c: a for a, c in zip(frames.actions[::-1], frames.clips[::-1], strict=True)}
+        for clip, v in results["per_clip"].items():
+            v["action"] = str(first_action[clip])
+    results.update(
+        {
+            "dataset": dataset,
+            "split": split,
+            "checkpoint": str(checkpoint),
+            "epoch": int(state["epoch"]),
+            "variant": config.variant,
+            "flip_test": bool(flip),
+            "inference_s": infer_s,
+            "inference_samples_per_s": len(frames) / max(infer_s, 1e-9),
+            "metrics_s": metric_s,
+            "mean_prediction_norm_mm": float(np.abs(pred).mean()),
+        }
+    )
+    return results, config
+
+
+def main(args: argparse.Namespace) -> int:
+    import torch
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    results, config = run_evaluation(
+        args.checkpoint, args.dataset, args.split, args.root, args.flip_test, args.batch_size
+    )
+    ckpt = Path(args.checkpoint)
+    run_dir = ckpt if ckpt.is_dir() else ckpt.parent
+    out = Path(args.out) if args.out else run_dir / f"eval-{results['dataset']}-{args.split}"
+    out.mkdir(parents=True, exist_ok=True)
+    title = (
+        f"PoseKAN ({config.variant}, F={config.hidden}) on {results['dataset']} "
+        f"{args.split}, epoch {results['epoch']}"
+    )
+    md = format_markdown(results, title)
+    (out / "metrics.json").write_text(json.dumps(results, indent=2))
+    (out / "metrics.md").write_text(md + "\n")
+    print(md)
+    print(
+        f"inference {results['inference_samples_per_s']:.0f} samples/s "
+        f"({results['num_frames']} frames, flip_test={results['flip_test']}); "
+        f"metrics {results['metrics_s']:.2f}s"
+    )
+    print(f"wrote {out / 'metrics.json'} and {out / 'metrics.md'}")
+    return 0

@@ -1,0 +1,245 @@
+"""Run configuration of the PoseKAN lifter: one flat dataclass, presets and config files.
+
+Resolution order (later wins): the dataclass defaults (= the paper's recipe), the chosen
+preset, a config file (JSON or TOML), then options given explicitly on the command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    tomllib = None  # type: ignore[assignment]
+
+VARIANTS = ("paper", "official")
+
+#: Keys that fix the model's structure: a checkpoint only loads into a model whose
+#: configuration agrees on all of them.
+MODEL_KEYS = (
+    "variant",
+    "num_joints",
+    "hidden",
+    "num_blocks",
+    "layers_per_block",
+    "s",
+    "grid_size",
+    "spline_order",
+)
+
+
+def _opt(default: Any, help: str, group: str) -> Any:
+    return field(default=default, metadata={"help": help, "group": group})
+
+
+@dataclass
+class Config:
+    """All options of ``train`` (the defaults are the paper's settings)."""
+
+    # data
+    dataset: str = _opt("embedded", "dataset name for load_sequences", "data")
+    data_root: str | None = _opt(None, "dataset root folder (None: the loader's default)", "data")
+    num_joints: int = _opt(16, "joint layout: 16 or 17 (Human3.6M order)", "data")
+    train_split: str = _opt("train", "split used for training", "data")
+    val_split: str = _opt("val", "split used for model selection (never the test split)", "data")
+    test_split: str = _opt("test", "split evaluated after training", "data")
+    frame_stride: int = _opt(1, "keep every n-th training frame", "data")
+    max_train_frames: int = _opt(0, "cap on training frames after the stride (0: all)", "data")
+    max_val_frames: int = _opt(0, "cap on validation frames (0: all)", "data")
+    # model
+    variant: str = _opt("paper", "model variant: 'paper' or 'official' (authors' code)", "model")
+    hidden: int = _opt(240, "embedding dimension F", "model")
+    num_blocks: int = _opt(4, "residual PoseKAN blocks", "model")
+    layers_per_block: int = _opt(5, "PoseKAN layers before the LayerNorm in a block", "model")
+    s: float = _opt(0.2, "spectral modulation scale s", "model")
+    grid_size: int = _opt(5, "B-spline grid size G", "model")
+    spline_order: int = _opt(3, "B-spline order k", "model")
+    dropout: float = _opt(0.2, "dropout after each PoseKAN layer", "model")
+    # optimisation
+    epochs: int = _opt(30, "training epochs", "train")
+    batch_size: int = _opt(64, "mini-batch size", "train")
+    lr: float = _opt(1e-3, "initial learning rate (AMSGrad)", "train")
+    lr_decay: float = _opt(0.99, "multiplicative learning-rate decay", "train")
+    lr_decay_every: int = _opt(4, "epochs between learning-rate decays", "train")
+    alpha: float = _opt(0.03, "loss weight of the MAE term: (1-a) MSE + a MAE", "train")
+    flip_train: bool = _opt(True, "random horizontal flip augmentation in training", "train")
+    flip_test: bool = _opt(True, "average with the flipped input at validation/test", "train")
+    seed: int = _opt(0, "random seed (model init, shuffling, dropout, flips)", "train")
+    threads: int = _opt(0, "torch intra-op threads (0: leave torch's default)", "train")
+    eval_batch_size: int = _opt(1024, "batch size for validation and evaluation", "train")
+    progress: bool = _opt(True, "show a tqdm progress bar per epoch", "train")
+    # output
+    out_dir: str = _opt("runs", "parent folder of the run folders", "output")
+    run_name: str = _opt("", "run folder name (empty: <preset>-<variant>-seed<seed>)", "output")
+    preset: str = _opt("paper", "preset the run started from (informational)", "output")
+
+    def validate(self) -> Config:
+        """Check ranges and names; raise ValueError naming expected vs received."""
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.num_joints not in (16, 17):
+            raise ValueError(f"num_joints must be 16 or 17, got {self.num_joints}")
+        positive = (
+            "hidden",
+            "num_blocks",
+            "layers_per_block",
+            "grid_size",
+            "spline_order",
+            "epochs",
+            "batch_size",
+            "lr_decay_every",
+            "frame_stride",
+            "eval_batch_size",
+        )
+        for name in positive:
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.s <= 1.0:
+            raise ValueError(f"s must be in [0, 1], got {self.s}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.val_split == self.test_split:
+            raise ValueError(
+                "val_split must differ from test_split: checkpoints are selected "
+                f"on validation data, got both = {self.val_split!r}"
+            )
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def model_dict(self) -> dict[str, Any]:
+        """The structural subset of the configuration (see :data:`MODEL_KEYS`)."""
+        return {k: getattr(self, k) for k in MODEL_KEYS}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Config:
+        """Build from a mapping; unknown keys raise ValueError (typos must not pass silently)."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown config keys {unknown}; expected a subset of {sorted(names)}")
+        return cls(**{k: _coerce(cls, k, v) for k, v in data.items()}).validate()
+
+
+def _coerce(cls: type, name: str, value: Any) -> Any:
+    kind = {f.name: f.type for f in fields(cls)}[name]
+    if value is None:
+        return None
+    if kind == "bool" and not isinstance(value, bool):
+        raise TypeError(f"config key {name!r} expects a bool, got {value!r}")
+    if kind == "int":
+        if isinstance(value, bool) or not float(value).is_integer():
+            raise TypeError(f"config key {name!r} expects an int, got {value!r}")
+        return int(value)
+    if kind == "float":
+        return float(value)
+    return value
+
+
+#: Presets. "paper": the published settings. "quick": the README main-job budget
+#: (trains in about six minutes on two shared CPU cores, see docs/pose3d.md).
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "quick": {
+        "hidden": 64,
+        "num_blocks": 2,
+        "layers_per_block": 2,
+        "epochs": 6,
+        "batch_size": 64,
+        "lr": 2e-3,
+        "lr_decay_every": 1,
+        "lr_decay": 0.9,
+        "dropout": 0.1,
+        "frame_stride": 2,
+        "threads": 2,
+    },
+}
+
+
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    """Read a JSON (``.json``) or TOML (``.toml``) config file into a dict."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file not found: {path}")
+    if path.suffix == ".json":
+        data = json.loads(path.read_text())
+    elif path.suffix == ".toml":
+        if tomllib is None:
+            raise ValueError("TOML config files need Python >= 3.11; use a .json file")
+        data = tomllib.loads(path.read_text())
+    else:
+        raise ValueError(f"config file must end in .json or .toml, got {path.name!r}")
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {path} must hold a mapping, got {type(data).__name__}")
+    return data
+
+
+def resolve_config(
+    preset: str = "paper",
+    config_file: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> Config:
+    """Defaults -> preset -> config file -> overrides; returns a validated Config."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    data: dict[str, Any] = {**PRESETS[preset], "preset": preset}
+    if config_file is not None:
+        data.update(load_config_file(config_file))
+    data.update(overrides or {})
+    return Config.from_dict(data)
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add one option per Config field; defaults are None so only explicit ones override."""
+    groups: dict[str, argparse._ArgumentGroup] = {}
+    defaults = Config()
+    for f in fields(Config):
+        if f.name == "preset":
+            continue
+        group_name = f.metadata["group"]
+        if group_name not in groups:
+            groups[group_name] = parser.add_argument_group(f"{group_name} options")
+        group = groups[group_name]
+        help_text = f"{f.metadata['help']} (paper default: {getattr(defaults, f.name)!r})"
+        if f.type == "bool":
+            group.add_argument(
+                _flag(f.name),
+                dest=f.name,
+                default=None,
+                action=argparse.BooleanOptionalAction,
+                help=help_text,
+            )
+        else:
+            caster = {"int": int, "float": float}.get(str(f.type), str)
+            group.add_argument(
+                _flag(f.name),
+                dest=f.name,
+                type=caster,
+                default=None,
+                metavar=f.name.upper(),
+                help=help_text,
+            )
+
+
+def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The Config fields given explicitly on the command line."""
+    return {
+        f.name: getattr(args, f.name)
+        for f in fields(Config)
+        if f.name != "preset" and getattr(args, f.name, None) is not None
+    }

@@ -1,0 +1,291 @@
+"""PoseKAN: the paper's graph-KAN 2D-to-3D pose lifter, and the authors' released variant.
+
+``variant="paper"`` follows the paper (every layer is a :class:`graphkan.nn.GraphKANConv`,
+``H' = KAN(P H + X)`` with ``P = (1-s) Â + s Â²``). ``variant="official"`` reproduces the
+structure of the authors' released code (see ``docs/pose3d.md``): a tied five-fold layer,
+``kan(P H) + kan(X)``, a learnable J×J offset ``Q`` of the adjacency, their left-only
+normalisation with unit diagonal, ``P = ((1-s) I + s A) A`` with ``A = s (Â + Q)``, a scalar
+zero-initialised GRN across joints, and GELU as the KAN's base activation.
+
+Interpretation (the paper is dimensionally ambiguous): the "initial residual" ``X`` of the
+start layer is the 2D input (2 channels); every later layer needs an ``X`` with ``F``
+channels, so the start layer's output is used as ``X`` for the blocks and the end layer
+(this is also what the released code does for its end layer).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from graphkan.nn import GRN, GraphKANConv, KANLinear
+
+__all__ = [
+    "PoseKAN",
+    "OfficialPoseKANLayer",
+    "ScalarGRN",
+    "build_model",
+    "count_parameters",
+    "official_code_reported_count",
+]
+
+
+class OfficialPoseKANLayer(nn.Module):
+    r"""One layer of the authors' released code, built from KANLinear and torch only.
+
+    .. math::
+        A = \mathrm{sym}\bigl(s\,(\tilde A + Q)\bigr),\quad
+        P = ((1-s) I + s A) A,\quad
+        H' = \mathrm{kan}(P H) + \mathrm{kan}(X) + b
+
+    with :math:`\tilde A = D^{-1/2} A_0` (left multiplication only) and its diagonal set to 1.
+
+    Args:
+        in_channels: input features.
+        out_channels: output features.
+        adjacency: the 0/1 skeleton adjacency ``(J, J)`` without self loops.
+        s: modulation scale (default: 0.2).
+        grid_size: B-spline grid size (default: 5).
+        spline_order: B-spline order (default: 3).
+
+    Shapes:
+        - h: ``(B, J, in)``, x0: ``(B, J, in)`` -> ``(B, J, out)``
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        adjacency: Tensor,
+        s: float = 0.2,
+        grid_size: int = 5,
+        spline_order: int = 3,
+    ) -> None:
+        super().__init__()
+        num_joints = adjacency.shape[0]
+        deg = adjacency.sum(dim=1).clamp(min=1.0)
+        # Left-only normalisation D^-1/2 A, then unit diagonal, as in the released code.
+        norm = deg.pow(-0.5).unsqueeze(1) * adjacency
+        norm.fill_diagonal_(1.0)
+        self.register_buffer("adj_norm", norm)
+        self.register_buffer("eye", torch.eye(num_joints))
+        self.s = float(s)
+        self.Q = nn.Parameter(torch.full((num_joints, num_joints), 1e-6))
+        self.kan = KANLinear(
+            in_channels,
+            out_channels,
+            grid_size=grid_size,
+            spline_order=spline_order,
+            base_activation=nn.GELU,
+            bias=False,
+        )
+        self.bias = nn.Parameter(torch.zeros(out_channels))
+
+    def propagation_matrix(self) -> Tensor:
+        """The effective ``(J, J)`` propagation matrix ``P`` (depends on the learnable Q)."""
+        a = self.s * (self.adj_norm + self.Q)
+        a = 0.5 * (a + a.T)
+        return ((1.0 - self.s) * self.eye + self.s * a) @ a
+
+    def forward(self, h: Tensor, x0: Tensor) -> Tensor:
+        p = self.propagation_matrix()
+        return self.kan(torch.matmul(p, h)) + self.kan(x0) + self.bias
+
+
+class ScalarGRN(nn.Module):
+    """The released code's GRN: scalar zero-initialised gamma/beta, L2 norm across joints.
+
+    Shapes:
+        - x: ``(B, J, F)`` -> ``(B, J, F)``
+    """
+
+    def __init__(self, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.gamma = nn.Parameter(torch.zeros(1))
+        self.beta = nn.Parameter(torch.zeros(1))
+        self.eps = eps
+
+    def forward(self, x: Tensor) -> Tensor:
+        gx = torch.linalg.vector_norm(x, dim=1, keepdim=True)  # (B, 1, F): across joints
+        nx = gx / (gx.mean(dim=-1, keepdim=True) + self.eps)
+        return self.gamma * (x * nx) + self.beta + x
+
+
+class PoseKAN(nn.Module):
+    r"""PoseKAN lifter: start layer, residual blocks, GRN, end layer.
+
+    Block (paper): ``layers_per_block`` PoseKAN layers, LayerNorm, one more PoseKAN layer +
+    GELU, plus the block's input; dropout after each PoseKAN layer (not after the end layer).
+    In the official variant the ``layers_per_block`` layers share one module (tied weights)
+    and the closing GELU is applied twice around the dropout, as in the released code.
+
+    Args:
+        edge_index: skeleton edges ``[2, E]`` (both directions), e.g. ``Skeleton.edge_index()``.
+        num_joints: J.
+        variant: ``"paper"`` or ``"official"`` (default: ``"paper"``).
+        hidden: embedding dimension F (default: 240).
+        num_blocks: residual blocks (default: 4).
+        layers_per_block: layers before the LayerNorm (default: 5).
+        s: modulation scale (default: 0.2).
+        grid_size: B-spline grid size (default: 5).
+        spline_order: B-spline order (default: 3).
+        dropout: dropout probability (default: 0.2).
+
+    Shapes:
+        - x: ``(B, J, 2)`` screen-normalised 2D keypoints -> ``(B, J, 3)`` root-relative 3D
+          (in the training target's unit, metres in this example).
+    """
+
+    def __init__(
+        self,
+        edge_index: Tensor,
+        num_joints: int,
+        variant: str = "paper",
+        hidden: int = 240,
+        num_blocks: int = 4,
+        layers_per_block: int = 5,
+        s: float = 0.2,
+        grid_size: int = 5,
+        spline_order: int = 3,
+        dropout: float = 0.2,
+    ) -> None:
+        super().__init__()
+        if variant not in ("paper", "official"):
+            raise ValueError(f"variant must be 'paper' or 'official', got {variant!r}")
+        edge_index = torch.as_tensor(edge_index, dtype=torch.long)
+        if edge_index.dim() != 2 or edge_index.shape[0] != 2:
+            raise ValueError(f"edge_index must have shape [2, E], got {tuple(edge_index.shape)}")
+        if int(edge_index.max()) >= num_joints:
+            raise ValueError(
+                f"edge_index refers to joint {int(edge_index.max())} but num_joints={num_joints}"
+            )
+        self.variant = variant
+        self.num_joints = num_joints
+        self.hidden = hidden
+        self.num_blocks = num_blocks
+        self.layers_per_block = layers_per_block
+        self.register_buffer("edge_index", edge_index.clone(), persistent=False)
+        self.drop = nn.Dropout(dropout)
+        self.act = nn.GELU()
+        kan = {"s": s, "grid_size": grid_size, "spline_order": spline_order}
+
+        if variant == "paper":
+
+            def make(i: int, o: int) -> nn.Module:
+                return GraphKANConv(i, o, residual="input", **kan)
+        else:
+            adjacency = torch.zeros(num_joints, num_joints)
+            adjacency[edge_index[0], edge_index[1]] = 1.0
+            adjacency = ((adjacency + adjacency.T) > 0).float()
+
+            def make(i: int, o: int) -> nn.Module:
+                return OfficialPoseKANLayer(i, o, adjacency, **kan)
+
+        self.start = make(2, hidden)
+        self.blocks = nn.ModuleList()
+        for _ in range(num_blocks):
+            block = nn.Module()
+            if variant == "paper":
+                block.layers = nn.ModuleList(make(hidden, hidden) for _ in range(layers_per_block))
+            else:
+                block.tied = make(hidden, hidden)  # one module applied layers_per_block times
+            block.norm = nn.LayerNorm(hidden)
+            block.closing = make(hidden, hidden)
+            self.blocks.append(block)
+        self.grn = GRN(hidden) if variant == "paper" else ScalarGRN()
+        self.end = make(hidden, 3)
+
+    def _layer(self, layer: nn.Module, h: Tensor, x0: Tensor) -> Tensor:
+        if self.variant == "paper":
+            return layer(h, self.edge_index, x0=x0)
+        return layer(h, x0)
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.dim() != 3 or x.shape[1] != self.num_joints or x.shape[2] != 2:
+            raise ValueError(
+                f"PoseKAN expects input of shape (B, {self.num_joints}, 2), got {tuple(x.shape)}"
+            )
+        h = self.drop(self._layer(self.start, x, x))
+        x0 = h  # the initial residual with F channels (see the module docstring)
+        for block in self.blocks:
+            inp = h
+            if self.variant == "paper":
+                for layer in block.layers:
+                    h = self.drop(self._layer(layer, h, x0))
+            else:
+                for _ in range(self.layers_per_block):
+                    h = self.drop(self._layer(block.tied, h, x0))
+            h = block.norm(h)
+            h = self._layer(block.closing, h, x0)
+            if self.variant == "paper":
+                h = self.drop(self.act(h))
+            else:
+                h = self.act(self.drop(self.act(h)))  # released code: GELU twice with dropout
+            h = h + inp
+        h = self.grn(h)
+        return self._layer(self.end, h, x0)
+
+    def kan_layers(self) -> dict[str, KANLinear]:
+        """All KANLinear modules by qualified name (for activation-curve plots)."""
+        return {name: m for name, m in self.named_modules() if isinstance(m, KANLinear)}
+
+    def extra_repr(self) -> str:
+        return (
+            f"variant={self.variant!r}, joints={self.num_joints}, hidden={self.hidden}, "
+            f"blocks={self.num_blocks}x{self.layers_per_block}"
+        )
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Trainable parameters, each tensor counted once (tied layers count once)."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def official_code_reported_count(
+    hidden: int = 240,
+    num_joints: int = 16,
+    num_blocks: int = 4,
+    grid_size: int = 5,
+    spline_order: int = 3,
+) -> dict[str, int]:
+    """Reconstruct the paper's 5.72M: the official structure plus what its code also counts.
+
+    The released code's count adds, per layer, two tensors never used in ``forward``
+    (``W`` of shape (2, in, out) and ``M`` of shape (J, out)) and a post-refinement MLP of
+    132,128 parameters that is counted even when unused.
+
+    Returns:
+        dict with ``used`` (the honest count of the official structure), ``unused_tensors``,
+        ``refine_mlp`` and ``reported`` (their sum).
+    """
+    per_kan = grid_size + spline_order + 2  # base weight + G+k coefficients + scaler
+    dims = [(2, hidden)] + [(hidden, hidden)] * (2 * num_blocks) + [(hidden, 3)]
+    used = sum(i * o * per_kan + o + num_joints * num_joints for i, o in dims)
+    used += num_blocks * 2 * hidden + 2  # LayerNorms + scalar GRN
+    unused = sum(2 * i * o + num_joints * o for i, o in dims)
+    refine = 132_128
+    return {
+        "used": used,
+        "unused_tensors": unused,
+        "refine_mlp": refine,
+        "reported": used + unused + refine,
+    }
+
+
+def build_model(config: Any, edge_index: Tensor) -> PoseKAN:
+    """Build PoseKAN from a :class:`~examples.pose3d.config.Config` (or any object with its
+    model fields)."""
+    return PoseKAN(
+        edge_index,
+        num_joints=config.num_joints,
+        variant=config.variant,
+        hidden=config.hidden,
+        num_blocks=config.num_blocks,
+        layers_per_block=config.layers_per_block,
+        s=config.s,
+        grid_size=config.grid_size,
+        spline_order=config.spline_order,
+        dropout=config.dropout,
+    )

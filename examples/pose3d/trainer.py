@@ -1,0 +1,402 @@
+"""Training loop of the PoseKAN lifter: seeded, resumable, one folder per run.
+
+A run folder holds ``config.json`` (the resolved config), ``log.csv`` / ``log.json`` (one
+row per epoch), ``best.pt`` (lowest *validation* MPJPE; the test split is never looked at
+during training), ``last.pt`` and ``summary.json``. ``resume`` restores model, optimiser,
+scheduler, the data-order generator, the global RNG states and the epoch counter, so an
+interrupted run finishes with exactly the numbers of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import random
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from examples.pose3d.checkpoint import (
+    CheckpointError,
+    check_config_match,
+    load_checkpoint,
+    load_model_weights,
+    save_checkpoint,
+    set_rng_state,
+)
+from examples.pose3d.config import MODEL_KEYS, Config
+from examples.pose3d.loss import pose_loss
+from examples.pose3d.metrics import evaluate_poses
+from examples.pose3d.model import PoseKAN, build_model, count_parameters
+from examples.pose3d.skeleton import Skeleton, get_skeleton
+
+MM_PER_M = 1000.0
+LOG_FIELDS = (
+    "epoch",
+    "lr",
+    "train_loss",
+    "val_mpjpe",
+    "val_pa_mpjpe",
+    "train_time_s",
+    "val_time_s",
+    "samples_per_s",
+    "best",
+)
+
+
+@dataclass
+class FrameSet:
+    """Frames as arrays: inputs ``(N, J, 2)`` screen-normalised, targets ``(N, J, 3)`` mm."""
+
+    inputs: np.ndarray
+    targets: np.ndarray | None
+    actions: np.ndarray
+    clips: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.inputs.shape[0])
+
+    def subset(self, index: np.ndarray) -> FrameSet:
+        return FrameSet(
+            self.inputs[index],
+            None if self.targets is None else self.targets[index],
+            self.actions[index],
+            self.clips[index],
+        )
+
+    @classmethod
+    def from_sequences(cls, sequences: list[Any]) -> FrameSet:
+        """Flatten ``Sequence`` objects (``examples.pose3d.datasets``) into frames."""
+        if not sequences:
+            raise ValueError("no sequences given: the split is empty")
+        inputs = np.concatenate([s.keypoints_2d for s in sequences]).astype(np.float32)
+        has_3d = all(s.poses_3d is not None for s in sequences)
+        targets = (
+            np.concatenate([s.poses_3d for s in sequences]).astype(np.float32) if has_3d else None
+        )
+        lengths = [len(s.keypoints_2d) for s in sequences]
+        actions = np.repeat(np.array([s.action for s in sequences]), lengths)
+        clips = np.repeat(np.array([s.name for s in sequences]), lengths)
+        return cls(inputs, targets, actions, clips)
+
+
+def load_split(config: Config, split: str) -> FrameSet:
+    """Load one split of ``config.dataset`` through the data API."""
+    from examples.pose3d.datasets import load_sequences
+
+    sequences = load_sequences(
+        config.dataset, split, num_joints=config.num_joints, root=config.data_root
+    )
+    return FrameSet.from_sequences(sequences)
+
+
+def _cap(frames: FrameSet, stride: int, cap: int) -> FrameSet:
+    index = np.arange(0, len(frames), stride)
+    if cap and len(index) > cap:
+        # Evenly spaced, not the first `cap`: keeps every clip represented.
+        index = index[np.linspace(0, len(index) - 1, cap).round().astype(int)]
+    return frames.subset(index)
+
+
+def flip_poses(x: torch.Tensor, perm: list[int]) -> torch.Tensor:
+    """Horizontal flip: swap left/right joints and negate x. Shapes: ``(B, J, C)``."""
+    out = x[:, perm].clone()
+    out[..., 0] = -out[..., 0]
+    return out
+
+
+@torch.no_grad()
+def predict(
+    model: PoseKAN,
+    inputs: np.ndarray,
+    skeleton: Skeleton,
+    flip_test: bool = True,
+    batch_size: int = 1024,
+) -> np.ndarray:
+    """3D poses in mm for screen-normalised 2D inputs ``(N, J, 2)`` -> ``(N, J, 3)``.
+
+    With ``flip_test`` the prediction is averaged with the un-flipped prediction of the
+    flipped input (test-time augmentation).
+    """
+    inputs = np.asarray(inputs, dtype=np.float32)
+    if inputs.ndim != 3 or inputs.shape[1:] != (model.num_joints, 2):
+        raise ValueError(
+            f"expected 2D keypoints of shape (N, {model.num_joints}, 2), got "
+            f"{inputs.shape}; the model was trained with {model.num_joints} joints"
+        )
+    was_training = model.training
+    model.eval()
+    perm = skeleton.flip_permutation()
+    out = []
+    for chunk in torch.from_numpy(inputs).split(batch_size):
+        y = model(chunk)
+        if flip_test:
+            y = 0.5 * (y + flip_poses(model(flip_poses(chunk, perm)), perm))
+        out.append(y)
+    model.train(was_training)
+    if not out:
+        return np.zeros((0, model.num_joints, 3), dtype=np.float32)
+    return (torch.cat(out) * MM_PER_M).numpy()
+
+
+def configure_torch(config: Config) -> None:
+    """Threads and determinism (CPU kernels are deterministic at a fixed thread count)."""
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def run_dir_for(config: Config) -> Path:
+    name = config.run_name or f"{config.preset}-{config.variant}-seed{config.seed}"
+    return Path(config.out_dir) / name
+
+
+def _write_log(run_dir: Path, history: list[dict[str, Any]]) -> None:
+    with open(run_dir / "log.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
+        writer.writeheader()
+        writer.writerows(history)
+    (run_dir / "log.json").write_text(json.dumps(history, indent=2))
+
+
+def describe_parameter_counts(config: Config, edge_index: torch.Tensor) -> str:
+    """One line with the honest parameter counts of both variants at this config."""
+    counts = {}
+    state = torch.get_rng_state()  # building the other variant must not shift the seed
+    for variant in ("paper", "official"):
+        cfg = Config(**{**config.to_dict(), "variant": variant})
+        counts[variant] = count_parameters(build_model(cfg, edge_index))
+    torch.set_rng_state(state)
+    return (
+        f"parameters at F={config.hidden}, {config.num_blocks} blocks x "
+        f"{config.layers_per_block}: paper variant {counts['paper']:,}, official variant "
+        f"{counts['official']:,} (training: {config.variant})"
+    )
+
+
+def train(
+    config: Config,
+    *,
+    resume: str | Path | None = None,
+    data: dict[str, FrameSet] | None = None,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Train PoseKAN; returns the summary (also written to ``summary.json``).
+
+    Args:
+        config: the resolved configuration (ignored structurally when resuming: the run's
+            saved config is used, with this one's non-model options, e.g. ``epochs``).
+        resume: a run folder or a checkpoint file (``last.pt``) to continue.
+        data: optional ``{"train": FrameSet, "val": FrameSet}`` instead of loading the dataset.
+        log: where progress lines go.
+    """
+    state = None
+    if resume is not None:
+        resume = Path(resume)
+        ckpt_path = resume / "last.pt" if resume.is_dir() else resume
+        state = load_checkpoint(ckpt_path)
+        saved = Config.from_dict(state["config"])
+        given = config.to_dict()
+        check_config_match(saved.to_dict(), {k: given[k] for k in MODEL_KEYS}, str(ckpt_path))
+        # Keep everything of the saved run that shapes its numbers; allow more epochs/bars.
+        config = Config(**{**saved.to_dict(), "epochs": config.epochs, "progress": config.progress})
+        run_dir = ckpt_path.parent
+    else:
+        run_dir = run_dir_for(config)
+        if (run_dir / "last.pt").exists():
+            raise FileExistsError(
+                f"run folder {run_dir} already holds a run; pass --resume "
+                f"{run_dir} to continue it or choose another --run-name"
+            )
+    config.validate()
+    configure_torch(config)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+
+    skeleton = get_skeleton(config.num_joints)
+    if data is None:
+        data = {
+            "train": load_split(config, config.train_split),
+            "val": load_split(config, config.val_split),
+        }
+    train_set = _cap(data["train"], config.frame_stride, config.max_train_frames)
+    val_set = _cap(data["val"], 1, config.max_val_frames)
+    for name, frames in (("train", train_set), ("val", val_set)):
+        if frames.targets is None:
+            raise ValueError(f"the {name} split has no 3D poses: it cannot be used for training")
+        if frames.inputs.shape[1] != config.num_joints:
+            raise ValueError(
+                f"the {name} split has {frames.inputs.shape[1]} joints, the config "
+                f"expects num_joints={config.num_joints}"
+            )
+
+    seed_everything(config.seed)
+    edge_index = skeleton.edge_index()
+    log(describe_parameter_counts(config, edge_index))
+    model = build_model(config, edge_index)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, amsgrad=True)
+    scheduler = torch.optim.lr_scheduler.StepLR(
+        optimizer, step_size=config.lr_decay_every, gamma=config.lr_decay
+    )
+    generator = torch.Generator().manual_seed(config.seed + 1)
+    history: list[dict[str, Any]] = []
+    best_val, best_epoch, start_epoch = math.inf, 0, 0
+    if state is not None:
+        load_model_weights(model, state, str(run_dir))
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        generator.set_state(state["generator"])
+        set_rng_state(state["rng"])
+        extra = state["extra"]
+        history = list(extra["history"])
+        best_val, best_epoch = float(extra["best_val"]), int(extra["best_epoch"])
+        start_epoch = int(state["epoch"])
+        log(f"resumed {run_dir} after epoch {start_epoch}")
+
+    x_all = torch.from_numpy(train_set.inputs)
+    y_all = torch.from_numpy(train_set.targets) / MM_PER_M  # the loss works in metres
+    perm_flip = skeleton.flip_permutation()
+    n = len(train_set)
+    log(f"training on {n} frames, validating on {len(val_set)} frames -> {run_dir}")
+    total_start = time.perf_counter()
+    for epoch in range(start_epoch + 1, config.epochs + 1):
+        model.train()
+        t0 = time.perf_counter()
+        order = torch.randperm(n, generator=generator)
+        batches = order.split(config.batch_size)
+        bar = tqdm(
+            batches,
+            desc=f"epoch {epoch}/{config.epochs}",
+            leave=False,
+            disable=not config.progress,
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
+        loss_sum, seen = 0.0, 0
+        for idx in bar:
+            x, y = x_all[idx], y_all[idx]
+            if config.flip_train:
+                mask = torch.rand(len(idx), generator=generator) < 0.5
+                if bool(mask.any()):
+                    x, y = x.clone(), y.clone()
+                    x[mask] = flip_poses(x[mask], perm_flip)
+                    y[mask] = flip_poses(y[mask], perm_flip)
+            loss = pose_loss(model(x), y, config.alpha)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            loss_sum += float(loss) * len(idx)
+            seen += len(idx)
+            bar.set_postfix(loss=f"{loss_sum / seen:.5f}")
+        bar.close()
+        train_time = time.perf_counter() - t0
+        lr = optimizer.param_groups[0]["lr"]
+        scheduler.step()
+
+        t1 = time.perf_counter()
+        pred = predict(model, val_set.inputs, skeleton, config.flip_test, config.eval_batch_size)
+        metrics = evaluate_poses(pred, val_set.targets, val_set.actions)
+        val_time = time.perf_counter() - t1
+        improved = metrics["mpjpe"] < best_val
+        row = {
+            "epoch": epoch,
+            "lr": lr,
+            "train_loss": loss_sum / max(seen, 1),
+            "val_mpjpe": metrics["mpjpe"],
+            "val_pa_mpjpe": metrics["pa_mpjpe"],
+            "train_time_s": train_time,
+            "val_time_s": val_time,
+            "samples_per_s": seen / max(train_time, 1e-9),
+            "best": bool(improved),
+        }
+        history.append(row)
+        if improved:
+            best_val, best_epoch = metrics["mpjpe"], epoch
+        extra = {"history": history, "best_val": best_val, "best_epoch": best_epoch}
+        common = {
+            "model": model,
+            "config": config.to_dict(),
+            "epoch": epoch,
+            "optimizer": optimizer,
+            "scheduler": scheduler,
+            "generator": generator,
+            "extra": extra,
+        }
+        if improved:
+            save_checkpoint(run_dir / "best.pt", **common)
+        save_checkpoint(run_dir / "last.pt", **common)  # last: the resume point
+        _write_log(run_dir, history)
+        log(
+            f"epoch {epoch:3d}/{config.epochs}  train loss {row['train_loss']:.5f}  "
+            f"val MPJPE {row['val_mpjpe']:7.2f} mm  PA-MPJPE {row['val_pa_mpjpe']:7.2f} mm  "
+            f"lr {lr:.2e}  time {train_time:6.1f}s + {val_time:4.1f}s  "
+            f"{row['samples_per_s']:7.1f} samples/s{'  *best' if improved else ''}"
+        )
+
+    if not history:
+        raise ValueError(
+            f"nothing to train: the run already completed {start_epoch} epochs "
+            f"and epochs={config.epochs}"
+        )
+    summary = {
+        "run_dir": str(run_dir),
+        "epochs": config.epochs,
+        "best_epoch": best_epoch,
+        "best_val_mpjpe": best_val,
+        "final_val_mpjpe": history[-1]["val_mpjpe"],
+        "final_val_pa_mpjpe": history[-1]["val_pa_mpjpe"],
+        "final_train_loss": history[-1]["train_loss"],
+        "train_frames": n,
+        "val_frames": len(val_set),
+        "parameters": count_parameters(model),
+        "variant": config.variant,
+        "seed": config.seed,
+        "wall_time_s_this_process": time.perf_counter() - total_start,
+        "train_time_s_total": sum(r["train_time_s"] for r in history),
+        "mean_samples_per_s": float(np.mean([r["samples_per_s"] for r in history])),
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    log(f"done: best val MPJPE {best_val:.2f} mm at epoch {best_epoch}; run folder {run_dir}")
+    return summary
+
+
+def resume_config(resume: str | Path, overrides: dict[str, Any] | None = None) -> Config:
+    """The saved config of the run at ``resume`` with command-line ``overrides`` applied.
+
+    Structural overrides that differ from the run are kept, so that :func:`train` reports
+    them as a config mismatch instead of silently ignoring them.
+    """
+    resume = Path(resume)
+    path = resume / "last.pt" if resume.is_dir() else resume
+    saved = load_checkpoint(path)["config"]
+    return Config.from_dict({**saved, **(overrides or {})})
+
+
+def load_trained_model(path: str | Path) -> tuple[PoseKAN, Config, dict[str, Any]]:
+    """Build the model a checkpoint (file or run folder -> ``best.pt``) was trained as."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "best.pt"
+    state = load_checkpoint(path)
+    try:
+        config = Config.from_dict(state["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {path} holds an invalid config: {exc}") from exc
+    model = build_model(config, get_skeleton(config.num_joints).edge_index())
+    load_model_weights(model, state, str(path))
+    model.eval()
+    return model, config, state
