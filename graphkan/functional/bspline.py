@@ -1,0 +1,248 @@
+r"""Exact B-spline bases on per-feature knot grids (Cox--de Boor).
+
+Every input feature :math:`p` owns a strictly increasing knot vector
+:math:`t_{p,0} < \dots < t_{p,m-1}` with :math:`m = G + 2k + 1` knots for a grid of
+:math:`G` intervals and spline order :math:`k`. It carries :math:`n = G + k` B-splines
+
+.. math::
+    B_{i,0}(x) = [t_i \le x < t_{i+1}], \qquad
+    B_{i,k}(x) = \frac{x - t_i}{t_{i+k} - t_i} B_{i,k-1}(x)
+               + \frac{t_{i+k+1} - x}{t_{i+k+1} - t_{i+1}} B_{i+1,k-1}(x).
+
+Instead of running the recursion on all :math:`n` functions (which costs
+:math:`O(k \cdot n)` per input and keeps every level alive for autograd), the values
+are computed *locally*: an input in the knot span :math:`[t_j, t_{j+1})` meets only the
+:math:`k + 1` functions :math:`B_{j-k}, \dots, B_j`, and the triangular de Boor scheme
+produces exactly those, with the same arithmetic as the recursion above. The result is
+scattered into the dense ``(..., in_features, G + k)`` layout that a matrix product
+wants. Inputs outside :math:`[t_0, t_{m-1}]` give all-zero bases, as the recursion does (the
+last knot counts as inside, as in scipy, which matters only for order 0).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["make_grid", "bspline_basis", "bspline_basis_derivative", "check_grid"]
+
+
+def make_grid(
+    in_features: int,
+    grid_size: int,
+    spline_order: int,
+    grid_range: tuple[float, float] = (-1.0, 1.0),
+    *,
+    dtype: torch.dtype | None = None,
+    device: torch.device | str | None = None,
+) -> Tensor:
+    r"""A uniform knot grid, extended by ``spline_order`` knots beyond each end.
+
+    Args:
+        in_features (int): Number of input features (one knot vector each).
+        grid_size (int): Number of intervals :math:`G` inside ``grid_range``.
+        spline_order (int): Spline order :math:`k` (3 = cubic).
+        grid_range (tuple[float, float]): Interval covered by the full basis
+            (default: ``(-1.0, 1.0)``).
+        dtype (torch.dtype, optional): Dtype of the grid (default: torch's default).
+        device (torch.device, optional): Device of the grid (default: CPU).
+
+    Returns:
+        Tensor of shape ``(in_features, grid_size + 2 * spline_order + 1)``.
+    """
+    if grid_size < 1:
+        raise ValueError(f"grid_size must be an integer >= 1, got {grid_size!r}")
+    if spline_order < 0:
+        raise ValueError(f"spline_order must be an integer >= 0, got {spline_order!r}")
+    low, high = float(grid_range[0]), float(grid_range[1])
+    if not low < high:
+        raise ValueError(f"grid_range must be (low, high) with low < high, got {grid_range!r}")
+    step = (high - low) / grid_size
+    steps = torch.arange(-spline_order, grid_size + spline_order + 1, dtype=torch.float64)
+    knots = (low + step * steps).to(dtype=dtype or torch.get_default_dtype(), device=device)
+    return knots.expand(in_features, -1).contiguous()
+
+
+def check_grid(grid: Tensor, order: int) -> None:
+    """Raise a ``ValueError`` unless ``grid`` is a valid ``(in_features, m)`` knot grid."""
+    if not isinstance(grid, Tensor) or grid.dim() != 2:
+        got = tuple(grid.shape) if isinstance(grid, Tensor) else type(grid).__name__
+        raise ValueError(f"grid must be a 2-D tensor (in_features, num_knots), got {got}")
+    if order < 0:
+        raise ValueError(f"order must be >= 0, got {order}")
+    if grid.size(1) < order + 2:
+        raise ValueError(
+            f"a spline of order {order} needs at least {order + 2} knots per feature, "
+            f"got {grid.size(1)}"
+        )
+    if not bool(torch.isfinite(grid).all()):
+        raise ValueError("grid contains non-finite knots")
+    if not bool((grid.diff(dim=-1) > 0).all()):
+        raise ValueError("grid knots must be strictly increasing along each feature")
+
+
+def _padded_grid(grid: Tensor, order: int) -> Tensor:
+    """Extend every knot vector by ``order`` knots per side (edge spacing repeated).
+
+    The local de Boor scheme reads the ``2k`` knots around a span; padding lets spans
+    next to the ends read "virtual" knots, whose functions are dropped afterwards.
+    """
+    if order == 0:
+        return grid
+    steps = torch.arange(1, order + 1, dtype=grid.dtype, device=grid.device)
+    left = grid[:, :1] - (grid[:, 1:2] - grid[:, :1]) * steps.flip(0)
+    right = grid[:, -1:] + (grid[:, -1:] - grid[:, -2:-1]) * steps
+    return torch.cat([left, grid, right], dim=1)
+
+
+def local_basis(
+    x: Tensor, padded_grid: Tensor, order: int, *, derivative: bool = False
+) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+    r"""The :math:`k+1` non-zero B-splines at each input, by the local de Boor scheme.
+
+    Args:
+        x: Inputs of shape ``(rows, in_features)``.
+        padded_grid: Grid from :func:`_padded_grid`, shape ``(in_features, m + 2k)``.
+        order: Spline order :math:`k`.
+        derivative: Also return the derivatives of the :math:`k+1` values.
+
+    Returns:
+        ``(first, values, derivatives, inside)``: ``first`` (rows, in) is the index of the
+        first non-zero function in the unpadded numbering (may be negative near the left
+        end); ``values`` and ``derivatives`` are ``(rows, in, k + 1)``; ``inside`` marks
+        inputs in :math:`[t_0, t_{m-1}]` (all bases are zero elsewhere, NaN included).
+    """
+    in_features, num_padded = padded_grid.shape
+    num_knots = num_padded - 2 * order
+    # Span index j (in padded numbering): t_j <= x < t_{j+1}. searchsorted compares the
+    # stored knots exactly, so inputs that sit on a knot land in the right span.
+    span = torch.searchsorted(padded_grid, x.t().contiguous(), right=True).t() - 1
+    span = span.clamp_(order, num_knots + order - 2)
+    low, high = padded_grid[:, order], padded_grid[:, num_knots + order - 1]
+    # The last knot is closed, as scipy closes its last interval: for order 0 this makes
+    # B_{n-1}(t_{m-1}) = 1; for higher orders every basis is 0 there anyway.
+    inside = (x >= low) & (x <= high)
+
+    if order == 0:
+        values = inside.to(x.dtype).unsqueeze(-1)
+        deriv = torch.zeros_like(values) if derivative else None
+        return span, values, deriv, inside
+
+    # Knots t_{j-k+1} .. t_{j+k}: offset o is stored at position o + k - 1.
+    offsets = torch.arange(1 - order, order + 1, device=x.device)
+    flat_index = (
+        span.unsqueeze(-1)
+        + offsets
+        + (torch.arange(in_features, device=x.device) * num_padded).unsqueeze(-1)
+    )
+    knots = padded_grid.reshape(-1)[flat_index]  # (rows, in, 2k)
+    xe = x.unsqueeze(-1)
+    left = xe - knots[..., :order].flip(-1)  # left[j-1] = x - t_{span+1-j}, j = 1..k
+    right = knots[..., order:] - xe  # right[j-1] = t_{span+j} - x
+
+    # values[r] holds B_{span-level+r, level} while the level grows from 0 to k.
+    values = [torch.ones_like(x)]
+    lower: list[Tensor] = values
+    for level in range(1, order + 1):
+        if level == order:
+            lower = values  # order k-1 values, kept for the derivative
+        saved = torch.zeros_like(x)
+        new: list[Tensor] = []
+        for r in range(level):
+            r_right = right[..., r]
+            r_left = left[..., level - r - 1]
+            temp = values[r] / (r_right + r_left)
+            new.append(saved + r_right * temp)
+            saved = r_left * temp
+        new.append(saved)
+        values = new
+
+    deriv = None
+    if derivative:
+        # B'_{i,k} = k B_{i,k-1}/(t_{i+k}-t_i) - k B_{i+1,k-1}/(t_{i+k+1}-t_{i+1}), with
+        # i = span-k+q; lower[q'] = B_{span-k+1+q', k-1}.
+        terms = []
+        for q in range(order + 1):
+            term = torch.zeros_like(x)
+            if q >= 1:  # B_{i,k-1} = lower[q-1], knots t_{span+q} - t_{span+q-k}
+                width = right[..., q - 1] + left[..., order - q]
+                term = term + lower[q - 1] / width
+            if q <= order - 1:  # B_{i+1,k-1} = lower[q], knots t_{span+q+1} - t_{span+q+1-k}
+                width = right[..., q] + left[..., order - q - 1]
+                term = term - lower[q] / width
+            terms.append(term * order)
+        deriv = torch.stack(terms, dim=-1)
+
+    first = span - 2 * order  # first non-zero function, unpadded numbering
+    return first, torch.stack(values, dim=-1), deriv, inside
+
+
+def scatter_dense(first: Tensor, local: Tensor, inside: Tensor, num_bases: int) -> Tensor:
+    """Scatter local ``(rows, in, k+1)`` values into a dense ``(rows, in, num_bases)``."""
+    rows, in_features, width = local.shape
+    index = first.unsqueeze(-1) + torch.arange(width, device=first.device)
+    valid = (index >= 0) & (index < num_bases) & inside.unsqueeze(-1)
+    local = torch.where(valid, local, torch.zeros((), dtype=local.dtype, device=local.device))
+    dense = local.new_zeros(rows, in_features, num_bases)
+    # Dropped entries are zeros sent to a clamped index: scatter_add keeps them harmless.
+    return dense.scatter_add_(-1, index.clamp(0, num_bases - 1), local)
+
+
+def _flatten(x: Tensor, grid: Tensor, order: int, check: bool) -> tuple[Tensor, tuple[int, ...]]:
+    if check:
+        check_grid(grid, order)
+    if not isinstance(x, Tensor):
+        raise TypeError(f"x must be a torch.Tensor, got {type(x).__name__}")
+    if x.dim() < 1 or x.size(-1) != grid.size(0):
+        raise ValueError(
+            f"x must have shape (..., {grid.size(0)}) to match the grid's "
+            f"{grid.size(0)} features, got {tuple(x.shape)}"
+        )
+    return x.reshape(-1, grid.size(0)), tuple(x.shape)
+
+
+def bspline_basis(x: Tensor, grid: Tensor, order: int, *, check: bool = True) -> Tensor:
+    r"""B-spline basis values of every input on its feature's knot grid.
+
+    Exact Cox--de Boor values (half-open spans :math:`[t_i, t_{i+1})`); in float64 they
+    agree with :class:`scipy.interpolate.BSpline` to rounding error. Not differentiable
+    through autograd: use :func:`bspline_basis_derivative` for :math:`dB/dx`.
+
+    Args:
+        x (torch.Tensor): Inputs of shape ``(..., in_features)``.
+        grid (torch.Tensor): Strictly increasing knots, shape ``(in_features, m)``.
+        order (int): Spline order :math:`k`; there are :math:`m - k - 1` bases.
+        check (bool): Validate ``grid`` (a host sync; default: ``True``).
+
+    Returns:
+        Tensor of shape ``(..., in_features, m - order - 1)``.
+    """
+    flat, shape = _flatten(x, grid, order, check)
+    num_bases = grid.size(1) - order - 1
+    with torch.no_grad():
+        first, values, _, inside = local_basis(flat.detach(), _padded_grid(grid, order), order)
+        dense = scatter_dense(first, values, inside, num_bases)
+    return dense.reshape(*shape, num_bases)
+
+
+def bspline_basis_derivative(x: Tensor, grid: Tensor, order: int, *, check: bool = True) -> Tensor:
+    r"""Derivatives :math:`dB_i/dx` of the bases of :func:`bspline_basis`.
+
+    Args:
+        x (torch.Tensor): Inputs of shape ``(..., in_features)``.
+        grid (torch.Tensor): Strictly increasing knots, shape ``(in_features, m)``.
+        order (int): Spline order :math:`k`.
+        check (bool): Validate ``grid`` (default: ``True``).
+
+    Returns:
+        Tensor of shape ``(..., in_features, m - order - 1)`` (zero outside the grid and,
+        for ``order == 0``, everywhere: the jumps at knots are not represented).
+    """
+    flat, shape = _flatten(x, grid, order, check)
+    num_bases = grid.size(1) - order - 1
+    with torch.no_grad():
+        first, _, deriv, inside = local_basis(
+            flat.detach(), _padded_grid(grid, order), order, derivative=True
+        )
+        dense = scatter_dense(first, deriv, inside, num_bases)
+    return dense.reshape(*shape, num_bases)

@@ -1,0 +1,99 @@
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+from torch.nn import Parameter
+
+
+def _root(squares: Tensor) -> Tensor:
+    # The clamp keeps the gradient of an all-zero channel at 0 instead of 0 * inf = NaN.
+    return squares.clamp_min(torch.finfo(squares.dtype).tiny).sqrt()
+
+
+class GRN(torch.nn.Module):
+    r"""Global response normalisation from the `"ConvNeXt V2: Co-designing and Scaling
+    ConvNets with Masked Autoencoders" <https://arxiv.org/abs/2301.00808>`_ paper,
+    taken over the nodes of each graph:
+
+    .. math::
+        G_{g,c} = \Big(\sum_{i \in g} x_{i,c}^2\Big)^{1/2}, \qquad
+        N_{g,c} = \frac{G_{g,c}}{\frac{1}{C}\sum_{c'} G_{g,c'} + \epsilon}, \qquad
+        x'_{i,c} = \gamma_c\, x_{i,c} N_{g(i),c} + \beta_c + x_{i,c}.
+
+    :math:`\gamma` and :math:`\beta` start at zero, so the layer is the identity at
+    initialisation. Each graph is normalised on its own: its output never depends on the
+    other graphs of the batch.
+
+    Args:
+        channels (int): Number of feature channels :math:`C`.
+        eps (float, optional): Added to the mean response for stability
+            (default: ``1e-6``).
+
+    Shapes:
+        - **input:** node features :math:`(B, N, C)` (``B`` graphs of ``N`` nodes) or
+          :math:`(|\mathcal{V}|, C)` with an optional ``batch`` vector
+          :math:`(|\mathcal{V}|)` assigning each node to a graph (all one graph if
+          omitted)
+        - **output:** the shape of the input
+    """
+
+    def __init__(self, channels: int, eps: float = 1e-6) -> None:
+        super().__init__()
+        if not isinstance(channels, int) or channels < 1:
+            raise ValueError(f"channels must be a positive integer, got {channels!r}")
+        if eps <= 0:
+            raise ValueError(f"eps must be > 0, got {eps!r}")
+        self.channels = channels
+        self.eps = eps
+        self.gamma = Parameter(torch.empty(channels))
+        self.beta = Parameter(torch.empty(channels))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        torch.nn.init.zeros_(self.gamma)
+        torch.nn.init.zeros_(self.beta)
+
+    def forward(
+        self, x: Tensor, batch: Tensor | None = None, num_graphs: int | None = None
+    ) -> Tensor:
+        """Args:
+        x (torch.Tensor): Node features.
+        batch (torch.Tensor, optional): Graph index of every node, for 2-D ``x``.
+        num_graphs (int, optional): Number of graphs in ``batch`` (saves a host sync).
+        """
+        if not isinstance(x, Tensor) or x.dim() not in (2, 3) or x.size(-1) != self.channels:
+            got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+            raise ValueError(
+                f"GRN expects x of shape [N, {self.channels}] or [B, N, {self.channels}], got {got}"
+            )
+        if batch is None:
+            response = _root(x.pow(2).sum(dim=-2, keepdim=True))  # (..., 1, C)
+            scale = response / (response.mean(dim=-1, keepdim=True) + self.eps)
+        else:
+            if x.dim() != 2:
+                raise ValueError(f"a batch vector needs 2-D x [N, C], got {tuple(x.shape)}")
+            if not isinstance(batch, Tensor) or batch.dim() != 1 or batch.size(0) != x.size(0):
+                got = tuple(batch.shape) if isinstance(batch, Tensor) else type(batch).__name__
+                raise ValueError(
+                    f"batch must have shape [{x.size(0)}] (one graph index per node), got {got}"
+                )
+            if batch.dtype not in (torch.long, torch.int32):
+                raise TypeError(f"batch must be an integer tensor, got {batch.dtype}")
+            batch = batch.long()
+            if num_graphs is None:
+                num_graphs = int(batch.max()) + 1 if batch.numel() else 0
+            if not torch.compiler.is_compiling() and batch.numel():
+                low, high = int(batch.min()), int(batch.max())
+                if low < 0 or high >= num_graphs:
+                    raise ValueError(
+                        f"batch holds graph indices in [{low}, {high}], "
+                        f"expected 0..{num_graphs - 1}"
+                    )
+            squares = x.new_zeros(num_graphs, self.channels)
+            squares = squares.index_add(0, batch, x.pow(2))
+            response = _root(squares)
+            scale = (response / (response.mean(dim=-1, keepdim=True) + self.eps))[batch]
+        return self.gamma * (x * scale) + self.beta + x
+
+    def __repr__(self) -> str:
+        return f"{self.__class__.__name__}({self.channels})"

@@ -1,0 +1,371 @@
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torch.nn import Parameter
+
+from graphkan.functional.bspline import _padded_grid, bspline_basis, make_grid
+from graphkan.nn._spline_linear import spline_linear
+
+_OUT_OF_GRID = ("ignore", "warn", "clamp")
+
+
+class KANLinear(torch.nn.Module):
+    r"""The B-spline Kolmogorov--Arnold layer from the `"KAN: Kolmogorov-Arnold
+    Networks" <https://arxiv.org/abs/2404.19756>`_ paper.
+
+    Every input :math:`p` and output :math:`q` are joined by a learnable function
+
+    .. math::
+        \phi_{q,p}(x) = w^{b}_{q,p}\, b(x)
+            + w^{s}_{q,p} \sum_{i=0}^{G+k-1} c_{q,p,i} B_i(x),
+        \qquad
+        y_q = \sum_{p} \phi_{q,p}(x_p) + \beta_q,
+
+    with :math:`b` the base activation (SiLU by default), :math:`B_i` the
+    :math:`G + k` B-splines of order :math:`k` on the feature's knot grid, :math:`c`
+    the spline coefficients and :math:`w^{s}` a per-edge spline scaler. The forward pass
+    is two matrix products, :math:`b(x) W_b^\top` and :math:`B(x) (w^s c)^\top`; the
+    basis is built by an exact local Cox--de Boor scheme and recomputed in the backward
+    pass, so only :math:`x` is kept for it.
+
+    Parameters (the layout of efficient-kan and its descendants): ``base_weight``
+    :math:`(out, in)`, ``spline_weight`` :math:`c` :math:`(out, in, G + k)`,
+    ``spline_scaler`` :math:`w^s` :math:`(out, in)` and ``bias`` :math:`(out,)`; buffer
+    ``grid`` :math:`(in, G + 2k + 1)`. With the scaler this is
+    :math:`in \cdot out \cdot (G + k + 2) + out` parameters.
+
+    Initialisation: ``base_weight`` and ``spline_scaler`` are uniform in
+    :math:`\pm\,\text{scale}/\sqrt{in}` (``scale_base``, ``scale_spline``; the bound
+    ``nn.Linear`` uses, scaled), ``spline_weight`` uniform in :math:`\pm` ``scale_noise``
+    (times ``scale_spline / sqrt(in)`` when there is no scaler), ``bias`` zero. A larger
+    scale always means larger weights. At init the layer is close to
+    ``Linear(in, out)`` applied to :math:`b(x)`, with a small spline perturbation.
+
+    Inputs outside the grid: every B-spline vanishes beyond the extended grid and the
+    partition of unity :math:`\sum_i B_i = 1` holds only inside ``grid_range``, so far
+    outside it only the base branch remains. ``out_of_grid`` chooses what happens:
+    ``"ignore"`` (the plain KAN), ``"warn"`` (a :class:`RuntimeWarning` naming how many
+    values fell outside; costs a host sync) or ``"clamp"`` (the spline sees its input
+    clamped to ``grid_range``, so each spline is continued as a constant). Use
+    :meth:`update_grid` to move the grid to the data instead. Non-finite inputs are
+    never hidden: a NaN or infinite input makes its output row NaN/inf.
+
+    Args:
+        in_features (int): Size of each input sample.
+        out_features (int): Size of each output sample.
+        grid_size (int, optional): Number of grid intervals :math:`G` (default: ``5``).
+        spline_order (int, optional): Order :math:`k` of the B-splines (default: ``3``).
+        grid_range (tuple[float, float], optional): Range covered by the initial grid
+            (default: ``(-1.0, 1.0)``).
+        base_activation (type or callable, optional): The base function :math:`b`, a
+            module class (instantiated without arguments) or a callable
+            (default: :class:`torch.nn.SiLU`).
+        bias (bool, optional): Learn an additive bias (default: ``True``).
+        scale_noise (float, optional): Amplitude of the initial spline coefficients
+            (default: ``0.1``).
+        scale_base (float, optional): Scale of the initial base weights
+            (default: ``1.0``).
+        scale_spline (float, optional): Scale of the initial spline scaler
+            (default: ``1.0``).
+        spline_scaler (bool, optional): Learn the per-edge scaler :math:`w^s`
+            (default: ``True``).
+        grid_eps (float, optional): In :meth:`update_grid`, the weight of the uniform
+            grid mixed with the data quantiles; ``1`` gives a uniform grid
+            (default: ``0.02``).
+        out_of_grid (str, optional): ``"ignore"``, ``"warn"`` or ``"clamp"``, see above
+            (default: ``"ignore"``).
+
+    Shapes:
+        - **input:** :math:`(*, in)`
+        - **output:** :math:`(*, out)`
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        grid_size: int = 5,
+        spline_order: int = 3,
+        grid_range: tuple[float, float] = (-1.0, 1.0),
+        base_activation: type[torch.nn.Module] | Callable[[Tensor], Tensor] = torch.nn.SiLU,
+        bias: bool = True,
+        scale_noise: float = 0.1,
+        scale_base: float = 1.0,
+        scale_spline: float = 1.0,
+        spline_scaler: bool = True,
+        grid_eps: float = 0.02,
+        out_of_grid: str = "ignore",
+    ) -> None:
+        super().__init__()
+        for name, value in (("in_features", in_features), ("out_features", out_features)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if not isinstance(grid_size, int) or grid_size < 1:
+            raise ValueError(f"grid_size must be an integer >= 1, got {grid_size!r}")
+        if not isinstance(spline_order, int) or spline_order < 0:
+            raise ValueError(f"spline_order must be an integer >= 0, got {spline_order!r}")
+        if out_of_grid not in _OUT_OF_GRID:
+            raise ValueError(f"out_of_grid must be one of {_OUT_OF_GRID}, got {out_of_grid!r}")
+        if not 0.0 <= grid_eps <= 1.0:
+            raise ValueError(f"grid_eps must lie in [0, 1], got {grid_eps!r}")
+        self.in_features = in_features
+        self.out_features = out_features
+        self.grid_size = grid_size
+        self.spline_order = spline_order
+        self.grid_range = (float(grid_range[0]), float(grid_range[1]))
+        self.scale_noise = scale_noise
+        self.scale_base = scale_base
+        self.scale_spline = scale_spline
+        self.grid_eps = grid_eps
+        self.out_of_grid = out_of_grid
+        if isinstance(base_activation, type):
+            base_activation = base_activation()
+        self.base_activation = base_activation
+
+        self.register_buffer("grid", make_grid(in_features, grid_size, spline_order, grid_range))
+        self.base_weight = Parameter(torch.empty(out_features, in_features))
+        self.spline_weight = Parameter(torch.empty(out_features, in_features, self.num_bases))
+        if spline_scaler:
+            self.spline_scaler = Parameter(torch.empty(out_features, in_features))
+        else:
+            self.register_parameter("spline_scaler", None)
+        if bias:
+            self.bias = Parameter(torch.empty(out_features))
+        else:
+            self.register_parameter("bias", None)
+        self.reset_parameters()
+
+    @property
+    def num_bases(self) -> int:
+        """Number of B-splines per input, :math:`G + k`."""
+        return self.grid_size + self.spline_order
+
+    def reset_parameters(self) -> None:
+        r"""Re-initialise all parameters and reset the grid to ``grid_range``."""
+        with torch.no_grad():
+            self.grid.copy_(
+                make_grid(self.in_features, self.grid_size, self.spline_order, self.grid_range)
+            )
+        bound = 1.0 / math.sqrt(self.in_features)
+        torch.nn.init.uniform_(self.base_weight, -self.scale_base * bound, self.scale_base * bound)
+        if self.spline_scaler is not None:
+            torch.nn.init.uniform_(
+                self.spline_scaler, -self.scale_spline * bound, self.scale_spline * bound
+            )
+            noise = self.scale_noise
+        else:
+            noise = self.scale_noise * self.scale_spline * bound
+        torch.nn.init.uniform_(self.spline_weight, -noise, noise)
+        if self.bias is not None:
+            torch.nn.init.zeros_(self.bias)
+
+    def scaled_spline_weight(self) -> Tensor:
+        r"""The effective coefficients :math:`w^s_{q,p} c_{q,p,i}`, shape ``(out, in, G+k)``."""
+        if self.spline_scaler is None:
+            return self.spline_weight
+        return self.spline_weight * self.spline_scaler.unsqueeze(-1)
+
+    def _check_input(self, x: Tensor) -> None:
+        if not isinstance(x, Tensor):
+            raise TypeError(f"KANLinear expects a torch.Tensor, got {type(x).__name__}")
+        if x.dim() < 1 or x.size(-1) != self.in_features:
+            raise ValueError(
+                f"KANLinear expects inputs of shape (..., {self.in_features}), got {tuple(x.shape)}"
+            )
+        if not x.is_floating_point():
+            raise TypeError(f"KANLinear expects a floating-point input, got {x.dtype}")
+
+    def forward(self, x: Tensor) -> Tensor:
+        self._check_input(x)
+        shape = x.shape
+        x = x.reshape(-1, self.in_features)
+        base = F.linear(self.base_activation(x), self.base_weight, self.bias)
+        spline_in = x
+        if self.out_of_grid != "ignore":
+            low = self.grid[:, self.spline_order]
+            high = self.grid[:, -self.spline_order - 1]
+            if self.out_of_grid == "clamp":
+                spline_in = torch.minimum(torch.maximum(x, low), high)
+            else:
+                outside = int(((x < low) | (x > high)).sum())
+                if outside:
+                    warnings.warn(
+                        f"KANLinear: {outside} of {x.numel()} inputs lie outside the grid "
+                        "range; there the splines no longer sum to one (call update_grid "
+                        "or use out_of_grid='clamp')",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
+        weight = self.scaled_spline_weight().reshape(self.out_features, -1)
+        spline = spline_linear(
+            spline_in, _padded_grid(self.grid, self.spline_order), weight, self.spline_order
+        )
+        return (base + spline).reshape(*shape[:-1], self.out_features)
+
+    # ------------------------------------------------------------------ grids
+    def _spline_values(self, x: Tensor, grid: Tensor, coefficients: Tensor) -> Tensor:
+        """Per-edge spline values ``sum_i c[o,p,i] B_i(x[r,p])`` as ``(in, rows, out)``."""
+        basis = bspline_basis(x, grid, self.spline_order, check=False)  # (rows, in, n)
+        return torch.einsum("rpi,opi->pro", basis, coefficients)
+
+    def _refit(self, points: Tensor, new_grid: Tensor) -> Tensor:
+        """Least-squares coefficients on ``new_grid`` reproducing the splines at ``points``."""
+        old = self._spline_values(points, self.grid.double(), self.spline_weight.double())
+        basis = bspline_basis(points, new_grid, self.spline_order, check=False)
+        design = basis.permute(1, 0, 2)  # (in, rows, n)
+        # gelsd is rank-revealing: spans without data get the minimum-norm (zero) fit.
+        solution = torch.linalg.lstsq(design, old, driver="gelsd").solution  # (in, n, out)
+        return solution.permute(2, 0, 1)
+
+    @torch.no_grad()
+    def update_grid(self, x: Tensor, margin: float = 0.01) -> None:
+        r"""Move the grid to the data, keeping the layer's function on that data.
+
+        The interior knots become a mix of the data's quantiles (weight
+        :math:`1 - \epsilon`) and a uniform grid over the data's range widened by
+        ``margin`` (weight :math:`\epsilon` = ``grid_eps``); the spline coefficients are
+        then refitted by least squares to the old spline values on ``x``, the spline
+        scaler and base branch are untouched. Knot spans never have zero width, even
+        for a feature that is constant in ``x``.
+
+        Args:
+            x (torch.Tensor): Data of shape ``(..., in_features)``.
+            margin (float, optional): Widening of the data range (default: ``0.01``).
+        """
+        self._check_input(x)
+        if margin < 0:
+            raise ValueError(f"margin must be >= 0, got {margin}")
+        points = x.detach().reshape(-1, self.in_features).double()
+        if points.size(0) < 2:
+            raise ValueError(f"update_grid needs at least 2 samples, got {points.size(0)}")
+        if not bool(torch.isfinite(points).all()):
+            raise ValueError("update_grid got non-finite inputs")
+        g, k = self.grid_size, self.spline_order
+        ordered = points.sort(dim=0).values
+        quantile_index = torch.linspace(0, points.size(0) - 1, g + 1).round().long()
+        adaptive = ordered[quantile_index].t()  # (in, G + 1)
+        low, high = ordered[0] - margin, ordered[-1] + margin
+        # A constant feature still needs a grid of positive width.
+        min_width = 1e-3 * (1.0 + torch.maximum(low.abs(), high.abs()))
+        centre, half = (low + high) / 2, torch.maximum(high - low, min_width) / 2
+        low, high = centre - half, centre + half
+        step = ((high - low) / g).unsqueeze(1)
+        uniform = low.unsqueeze(1) + step * torch.arange(g + 1, dtype=torch.float64)
+        interior = self.grid_eps * uniform + (1 - self.grid_eps) * adaptive
+        # Enforce strictly increasing knots (ties in the quantiles when grid_eps == 0).
+        gap = 1e-3 * step
+        offsets = gap * torch.arange(g + 1, dtype=torch.float64)
+        interior = torch.cummax(interior - offsets, dim=1).values + offsets
+        new_grid = self._extend_knots(interior, step, k)
+        self._replace(new_grid, self._refit(points, new_grid))
+
+    @torch.no_grad()
+    def extend_grid(self, new_grid_size: int) -> None:
+        r"""Re-express the layer on a grid of ``new_grid_size`` intervals.
+
+        The new interior knots interpolate the old ones piecewise linearly, so when
+        ``new_grid_size`` is a multiple of ``grid_size`` the new grid refines the old one
+        and the function on the grid range is reproduced exactly (up to rounding);
+        otherwise it is the least-squares best fit on that range. ``spline_weight``
+        becomes a new :class:`~torch.nn.Parameter`: build the optimiser afterwards.
+
+        Args:
+            new_grid_size (int): The new number of intervals :math:`G'`.
+        """
+        if not isinstance(new_grid_size, int) or new_grid_size < 1:
+            raise ValueError(f"new_grid_size must be an integer >= 1, got {new_grid_size!r}")
+        g, k = self.grid_size, self.spline_order
+        old_interior = self.grid[:, k : k + g + 1].double()
+        position = torch.linspace(0, g, new_grid_size + 1, dtype=torch.float64)
+        left = position.floor().long().clamp(max=g - 1)
+        frac = position - left
+        interior = old_interior[:, left] * (1 - frac) + old_interior[:, left + 1] * frac
+        steps = (interior[:, 1:2] - interior[:, :1], interior[:, -1:] - interior[:, -2:-1])
+        new_grid = self._extend_knots(interior, steps, k)
+        samples = 8 * (new_grid_size + k) + 1
+        t = torch.linspace(0, 1, samples, dtype=torch.float64).unsqueeze(0)
+        points = (old_interior[:, :1] + t * (old_interior[:, -1:] - old_interior[:, :1])).t()
+        coefficients = self._refit(points.contiguous(), new_grid)
+        self.grid_size = new_grid_size
+        self._replace(new_grid, coefficients)
+
+    @staticmethod
+    def _extend_knots(interior: Tensor, step: Tensor | tuple[Tensor, Tensor], k: int) -> Tensor:
+        left_step, right_step = step if isinstance(step, tuple) else (step, step)
+        ramp = torch.arange(1, k + 1, dtype=interior.dtype)
+        left = interior[:, :1] - left_step * ramp.flip(0)
+        right = interior[:, -1:] + right_step * ramp
+        return torch.cat([left, interior, right], dim=1)
+
+    def _replace(self, grid: Tensor, coefficients: Tensor) -> None:
+        like = self.spline_weight
+        self.grid = grid.to(dtype=self.grid.dtype, device=self.grid.device).contiguous()
+        coefficients = coefficients.to(dtype=like.dtype, device=like.device).contiguous()
+        if coefficients.shape == like.shape:
+            like.copy_(coefficients)
+        else:
+            self.spline_weight = Parameter(coefficients, requires_grad=like.requires_grad)
+
+    # --------------------------------------------------------- introspection
+    def regularization_loss(
+        self, regularize_activation: float = 1.0, regularize_entropy: float = 1.0
+    ) -> Tensor:
+        r"""The KAN sparsity regulariser, :math:`\lambda_1 |\Phi|_1 + \lambda_e S(\Phi)`.
+
+        The magnitude of each edge is the mean absolute *effective* coefficient
+        :math:`|w^s_{q,p}| \cdot \overline{|c_{q,p}|}` (so the scaler counts), the
+        :math:`L_1` term their sum, and the entropy that of the magnitudes normalised to a
+        distribution. It is finite, with finite gradients, even when all weights are 0.
+
+        Args:
+            regularize_activation (float, optional): :math:`\lambda_1` (default: ``1.0``).
+            regularize_entropy (float, optional): :math:`\lambda_e` (default: ``1.0``).
+        """
+        magnitude = self.scaled_spline_weight().abs().mean(-1)
+        l1 = magnitude.sum()
+        tiny = torch.finfo(magnitude.dtype).tiny
+        p = magnitude / l1.clamp_min(tiny)
+        entropy = -(p * p.clamp_min(tiny).log()).sum()
+        return regularize_activation * l1 + regularize_entropy * entropy
+
+    @torch.no_grad()
+    def activation_curves(
+        self, num_points: int = 101, x_range: tuple[float, float] | None = None
+    ) -> tuple[Tensor, Tensor]:
+        r"""Sample every learned function :math:`\phi_{q,p}` (bias excluded).
+
+        Args:
+            num_points (int, optional): Samples per input feature (default: ``101``).
+            x_range (tuple[float, float], optional): Sampled interval; by default each
+                feature's own grid range.
+
+        Returns:
+            ``(xs, ys)`` with ``xs`` of shape ``(in, num_points)`` and ``ys`` of shape
+            ``(out, in, num_points)``: ``ys[q, p]`` is :math:`\phi_{q,p}` at ``xs[p]``.
+        """
+        if num_points < 2:
+            raise ValueError(f"num_points must be >= 2, got {num_points}")
+        t = torch.linspace(0, 1, num_points, dtype=self.grid.dtype, device=self.grid.device)
+        if x_range is None:
+            low = self.grid[:, self.spline_order : self.spline_order + 1]
+            high = self.grid[:, -self.spline_order - 1 :][:, :1]
+        else:
+            low = torch.full_like(self.grid[:, :1], float(x_range[0]))
+            high = torch.full_like(self.grid[:, :1], float(x_range[1]))
+        xs = low + t * (high - low)  # (in, P)
+        basis = bspline_basis(xs.t(), self.grid, self.spline_order, check=False)  # (P, in, n)
+        spline = torch.einsum("rpi,opi->opr", basis, self.scaled_spline_weight())
+        base = self.base_weight.unsqueeze(-1) * self.base_activation(xs).unsqueeze(0)
+        return xs, base + spline
+
+    def __repr__(self) -> str:
+        return (
+            f"{self.__class__.__name__}({self.in_features}, {self.out_features}, "
+            f"grid_size={self.grid_size}, spline_order={self.spline_order})"
+        )

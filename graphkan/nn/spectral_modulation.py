@@ -1,0 +1,351 @@
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+from torch_geometric.nn.conv import MessagePassing
+
+try:  # torch-sparse is optional: SparseTensor inputs only work when it is installed.
+    from torch_sparse import SparseTensor
+except ImportError:  # pragma: no cover - depends on the environment
+    SparseTensor = None
+
+_METHODS = ("auto", "dense", "sparse", "message_passing")
+
+# The automatic choice (see the class docstring); calibrated by benchmarks/propagation.py.
+DENSE_MAX_NODES = 4096
+DENSE_ALWAYS_NODES = 128
+DENSE_DENSITY_FACTOR = 6.0
+
+
+class _Graph(NamedTuple):
+    """A graph as a normalised edge list: ``out[col] += weight * x[row]``."""
+
+    row: Tensor
+    col: Tensor
+    weight: Tensor
+    num_nodes: int
+
+
+class SpectralModulation(MessagePassing):
+    r"""Multi-hop propagation by the spectral modulation filter of the `"PoseKAN:
+    Adaptive Graph Kolmogorov-Arnold Networks for 3D Human Pose Estimation"`
+    paper (3DV 2026, eqs. 9--12):
+
+    .. math::
+        \mathbf{X}' = \mathbf{P} \mathbf{X}, \qquad
+        \mathbf{P} = (1 - s)\hat{\mathbf{A}} + s \hat{\mathbf{A}}^2
+                   = ((1 - s)\mathbf{I} + s\hat{\mathbf{A}})\hat{\mathbf{A}},
+        \qquad \hat{\mathbf{A}} = \mathbf{D}^{-1/2}\mathbf{A}\mathbf{D}^{-1/2}.
+
+    In the Laplacian's eigenbasis (:math:`\mathbf{L} = \mathbf{I} - \hat{\mathbf{A}}`)
+    :math:`\mathbf{P}` responds with :math:`(1 - s\lambda)(1 - \lambda)` at eigenvalue
+    :math:`\lambda` (:meth:`frequency_response`); the paper's filter
+    :math:`h_s(\lambda) = 1 / ((1+s)\lambda - s\lambda^2)` is the fixed point of the
+    iteration :math:`\mathbf{H} \leftarrow \mathbf{P}\mathbf{H} + \mathbf{X}`
+    (:meth:`filter_response`).
+
+    Graph semantics follow :func:`~torch_geometric.nn.conv.gcn_conv.gcn_norm`: messages
+    flow from ``edge_index[0]`` (source) to ``edge_index[1]`` (target); duplicate edges
+    add up; existing self-loops are kept and ``add_self_loops=True`` adds the missing ones
+    with weight 1; :math:`\mathbf{D}` holds the weighted in-degrees, nodes of zero
+    (or negative) degree are cut off (their rows and columns of :math:`\hat{\mathbf{A}}`
+    are 0, so isolated nodes give zero rows, never inf or NaN); a directed edge stays
+    directed. A torch.sparse, ``EdgeIndex``-free adjacency or ``SparseTensor`` is read as
+    PyG's ``adj_t``: entry ``[i, j]`` carries node ``j``'s message to node ``i``.
+
+    Three equivalent computations, chosen by ``method``:
+
+    - ``"dense"``: :math:`\mathbf{P}` is built as an :math:`N \times N` matrix and applied
+      with one (batched) matrix product. Best for small graphs such as a skeleton shared
+      by a batch ``[B, N, F]``.
+    - ``"sparse"``: two products with :math:`\hat{\mathbf{A}}` in CSR form, right to
+      left, :math:`\hat{\mathbf{A}}((1-s)\mathbf{X} + s\hat{\mathbf{A}}\mathbf{X})`;
+      :math:`\hat{\mathbf{A}}^2` is never formed; memory :math:`O(NF + E)`.
+    - ``"message_passing"``: two rounds of PyG gather/scatter message passing (the
+      reference; it materialises an :math:`E \times F` message tensor).
+    - ``"auto"`` (default): dense when :math:`N \le 128`, or when :math:`N \le 4096` and
+      :math:`N^2 \le 6 \cdot \text{nnz}(\hat{\mathbf{A}})`; sparse otherwise. Edge
+      weights that need gradients use dense (small graphs) or message passing.
+
+    The normalised operator is memoised between calls as long as the graph tensors are
+    the same objects, unmodified (their version counters are checked), with the same
+    ``s``, so a static graph costs its normalisation once; any change recomputes it. With
+    ``cached=True`` the first graph is reused for every later call without that check
+    (PyG semantics; only for a graph that never changes). Under :func:`torch.compile`
+    the operator is recomputed inside the compiled graph.
+
+    Args:
+        s (float, optional): The modulation :math:`s \in [0, 1]` balancing one- and
+            two-hop neighbours (default: ``0.2``).
+        normalize (bool, optional): Use :math:`\hat{\mathbf{A}}`; if ``False`` the
+            (weighted) adjacency is used as it is (default: ``True``).
+        add_self_loops (bool, optional): Add missing self-loops of weight 1 before
+            normalising (default: ``False``).
+        cached (bool, optional): Reuse the first graph's operator for all calls
+            (default: ``False``).
+        method (str, optional): ``"auto"``, ``"dense"``, ``"sparse"`` or
+            ``"message_passing"`` (default: ``"auto"``).
+
+    Shapes:
+        - **input:** node features :math:`(|\mathcal{V}|, F)` or :math:`(B, |\mathcal{V}|,
+          F)` (one graph shared by the batch), edge indices :math:`(2, |\mathcal{E}|)` or
+          a sparse matrix :math:`(|\mathcal{V}|, |\mathcal{V}|)`, edge weights
+          :math:`(|\mathcal{E}|)` *(optional)*
+        - **output:** the shape of the input features
+    """
+
+    def __init__(
+        self,
+        s: float = 0.2,
+        normalize: bool = True,
+        add_self_loops: bool = False,
+        cached: bool = False,
+        method: str = "auto",
+    ) -> None:
+        super().__init__(aggr="add", node_dim=-2)
+        if isinstance(s, bool) or not isinstance(s, (int, float)) or not 0.0 <= s <= 1.0:
+            raise ValueError(f"s must be a number in [0, 1], got {s!r}")
+        if method not in _METHODS:
+            raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+        self.s = float(s)
+        self.normalize = normalize
+        self.add_self_loops = add_self_loops
+        self.cached = cached
+        self.method = method
+        self._memo: tuple | None = None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Clear the memoised operator (the module has no parameters)."""
+        super().reset_parameters()
+        self._memo = None
+
+    # --------------------------------------------------------------- graph
+    def _read_graph(self, x: Tensor, edge_index, edge_weight: Tensor | None) -> _Graph:
+        num_nodes = x.size(-2)
+        if SparseTensor is not None and isinstance(edge_index, SparseTensor):
+            if edge_weight is not None:
+                raise ValueError("edge_weight must be None when the graph is a SparseTensor")
+            col, row, weight = edge_index.coo()  # adj_t[target, source]
+            size = edge_index.sizes()
+            weight = torch.ones_like(row, dtype=x.dtype) if weight is None else weight
+            self._check_square(size, num_nodes)
+            return _Graph(row, col, weight.to(x.dtype), num_nodes)
+        if not isinstance(edge_index, Tensor):
+            raise TypeError(
+                "edge_index must be a LongTensor [2, num_edges], an EdgeIndex, a torch.sparse "
+                f"adjacency or a SparseTensor, got {type(edge_index).__name__}"
+            )
+        if edge_index.is_sparse or edge_index.layout in (torch.sparse_csr, torch.sparse_csc):
+            if edge_weight is not None:
+                raise ValueError("edge_weight must be None when the graph is a sparse matrix")
+            self._check_square(tuple(edge_index.shape), num_nodes)
+            coo = edge_index.to_sparse_coo().coalesce()
+            col, row = coo.indices()
+            return _Graph(row, col, coo.values().to(x.dtype), num_nodes)
+
+        edge_index = edge_index.as_subclass(Tensor)  # EdgeIndex -> plain indices
+        if edge_index.dim() != 2 or edge_index.size(0) != 2:
+            raise ValueError(
+                f"edge_index must have shape [2, num_edges], got {tuple(edge_index.shape)}"
+            )
+        if edge_index.dtype not in (torch.long, torch.int32):
+            raise TypeError(
+                f"edge_index must be an integer tensor (torch.long), got {edge_index.dtype}"
+            )
+        if not torch.compiler.is_compiling() and edge_index.numel() > 0:
+            low, high = int(edge_index.min()), int(edge_index.max())
+            if low < 0 or high >= num_nodes:
+                raise ValueError(
+                    f"edge_index holds node indices in [{low}, {high}], but x has "
+                    f"{num_nodes} nodes (valid: 0..{num_nodes - 1})"
+                )
+        edge_index = edge_index.long()
+        num_edges = edge_index.size(1)
+        if edge_weight is None:
+            weight = torch.ones(num_edges, dtype=x.dtype, device=x.device)
+        else:
+            if edge_weight.dim() != 1 or edge_weight.size(0) != num_edges:
+                raise ValueError(
+                    f"edge_weight must have shape [{num_edges}] (one per edge), "
+                    f"got {tuple(edge_weight.shape)}"
+                )
+            weight = edge_weight.to(x.dtype)
+        return _Graph(edge_index[0], edge_index[1], weight, num_nodes)
+
+    @staticmethod
+    def _check_square(size: tuple, num_nodes: int) -> None:
+        if len(size) != 2 or size[0] != num_nodes or size[1] != num_nodes:
+            raise ValueError(
+                f"the adjacency must be [{num_nodes}, {num_nodes}] to match x, got {list(size)}"
+            )
+
+    def normalized_graph(
+        self,
+        x: Tensor,
+        edge_index,
+        edge_weight: Tensor | None = None,
+        edge_modulation: Tensor | None = None,
+    ) -> _Graph:
+        r"""The edges of :math:`\hat{\mathbf{A}}` (or :math:`\mathbf{A}`) with their weights.
+
+        ``edge_modulation`` (one value per input edge) is added to the weights after
+        normalisation.
+        """
+        row, col, weight, n = self._read_graph(x, edge_index, edge_weight)
+        num_input_edges = row.numel()
+        if self.add_self_loops:
+            # Every node gets a loop; those that had one get weight 0, so the existing
+            # loop keeps its weight and the input edges keep their order (no host sync).
+            has_loop = torch.zeros(n, dtype=torch.bool, device=row.device)
+            has_loop = has_loop.index_put((row,), row == col, accumulate=True)
+            loops = torch.arange(n, device=row.device)
+            row, col = torch.cat([row, loops]), torch.cat([col, loops])
+            weight = torch.cat([weight, (~has_loop).to(weight.dtype)])
+        if self.normalize:
+            degree = weight.new_zeros(n).scatter_add_(0, col, weight)
+            inv_sqrt = torch.where(degree > 0, degree.clamp_min(1e-30).rsqrt(), 0.0)
+            weight = inv_sqrt[row] * weight * inv_sqrt[col]
+        if edge_modulation is not None:
+            if edge_modulation.shape != (num_input_edges,):
+                raise ValueError(
+                    f"edge_modulation must have shape [{num_input_edges}], "
+                    f"got {tuple(edge_modulation.shape)}"
+                )
+            pad = weight.new_zeros(weight.numel() - num_input_edges)
+            weight = weight + torch.cat([edge_modulation.to(weight.dtype), pad])
+        return _Graph(row, col, weight, n)
+
+    def _choose(self, graph: _Graph) -> str:
+        if self.method != "auto":
+            return self.method
+        n, nnz = graph.num_nodes, graph.row.numel()
+        if n <= DENSE_ALWAYS_NODES or (
+            n <= DENSE_MAX_NODES and n * n <= DENSE_DENSITY_FACTOR * nnz
+        ):
+            return "dense"
+        return "message_passing" if graph.weight.requires_grad else "sparse"
+
+    @staticmethod
+    def _dense_adjacency(graph: _Graph) -> Tensor:
+        n = graph.num_nodes
+        adj = graph.weight.new_zeros(n, n)
+        return adj.index_put((graph.col, graph.row), graph.weight, accumulate=True)
+
+    def propagation_matrix(
+        self,
+        x: Tensor,
+        edge_index,
+        edge_weight: Tensor | None = None,
+        edge_modulation: Tensor | None = None,
+    ) -> Tensor:
+        r"""The dense :math:`N \times N` matrix :math:`\mathbf{P}` (for inspection and tests)."""
+        graph = self.normalized_graph(x, edge_index, edge_weight, edge_modulation)
+        adj = self._dense_adjacency(graph)
+        return (1.0 - self.s) * adj + self.s * (adj @ adj)
+
+    def _operator(
+        self, x: Tensor, edge_index, edge_weight: Tensor | None, edge_modulation: Tensor | None
+    ) -> tuple[str, object]:
+        """``(method, operator)``: dense P, CSR Â, or the normalised edge list."""
+        compiling = torch.compiler.is_compiling()
+        key = None
+        if not compiling:
+            if self.cached and self._memo is not None:
+                return self._memo[1]
+            tensors = (edge_index, edge_weight, edge_modulation)
+            key = (
+                self.s,
+                self.method,
+                x.dtype,
+                x.device,
+                x.size(-2),
+                tuple(
+                    (id(t), getattr(t, "_version", 0)) if t is not None else None for t in tensors
+                ),
+            )
+            if self._memo is not None and self._memo[0] == key:
+                return self._memo[1]
+        graph = self.normalized_graph(x, edge_index, edge_weight, edge_modulation)
+        method = self._choose(graph)
+        if method == "dense":
+            adj = self._dense_adjacency(graph)
+            op: object = (1.0 - self.s) * adj + self.s * (adj @ adj)
+        elif method == "sparse":
+            if graph.weight.requires_grad:
+                raise ValueError(
+                    "method='sparse' does not differentiate edge weights; use 'dense' or "
+                    "'message_passing' for edge weights that require gradients"
+                )
+            n = graph.num_nodes
+            op = (
+                torch.sparse_coo_tensor(torch.stack([graph.col, graph.row]), graph.weight, (n, n))
+                .coalesce()
+                .to_sparse_csr()
+            )
+        else:
+            op = graph
+        result = (method, op)
+        # A graph that carries gradients must be rebuilt every call (autograd history).
+        if not compiling and not graph.weight.requires_grad:
+            self._memo = (key, result)
+        return result
+
+    # ------------------------------------------------------------- forward
+    def forward(
+        self,
+        x: Tensor,
+        edge_index,
+        edge_weight: Tensor | None = None,
+        edge_modulation: Tensor | None = None,
+    ) -> Tensor:
+        if not isinstance(x, Tensor) or x.dim() not in (2, 3):
+            got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+            raise ValueError(f"x must have shape [N, F] or [B, N, F], got {got}")
+        if not x.is_floating_point():
+            raise TypeError(f"x must be a floating-point tensor, got {x.dtype}")
+        method, op = self._operator(x, edge_index, edge_weight, edge_modulation)
+        if method == "dense":
+            return torch.matmul(op, x)
+        if method == "sparse":
+            return self._sparse_apply(op, x)
+        graph = op
+        edges = torch.stack([graph.row, graph.col])
+        first = self.propagate(edges, x=x, edge_weight=graph.weight)
+        mixed = torch.lerp(x, first, self.s)
+        return self.propagate(edges, x=mixed, edge_weight=graph.weight)
+
+    def _sparse_apply(self, adj: Tensor, x: Tensor) -> Tensor:
+        if x.dim() == 3:  # [B, N, F] -> [N, B*F]: one sparse product for the whole batch
+            b, n, f = x.shape
+            flat = x.transpose(0, 1).reshape(n, b * f)
+            return self._sparse_apply(adj, flat).reshape(n, b, f).transpose(0, 1)
+        # Right to left: A((1 - s) x + s A x), two products, A^2 never formed.
+        return torch.sparse.mm(adj, torch.lerp(x, torch.sparse.mm(adj, x), self.s))
+
+    def message(self, x_j: Tensor, edge_weight: Tensor) -> Tensor:
+        return edge_weight.view(-1, 1) * x_j
+
+    # ------------------------------------------------------------ spectrum
+    def frequency_response(self, lam: Tensor | float) -> Tensor:
+        r"""Response of :math:`\mathbf{P}` at Laplacian eigenvalues :math:`\lambda`.
+
+        That is :math:`(1 - s\lambda)(1 - \lambda)`, for :math:`\lambda \in [0, 2]`.
+        """
+        lam = torch.as_tensor(lam, dtype=torch.get_default_dtype())
+        return (1.0 - self.s * lam) * (1.0 - lam)
+
+    def filter_response(self, lam: Tensor | float) -> Tensor:
+        r"""The paper's filter :math:`h_s(\lambda) = 1 / ((1+s)\lambda - s\lambda^2)`.
+
+        It is the response of the fixed point of :math:`\mathbf{H} \leftarrow
+        \mathbf{P}\mathbf{H} + \mathbf{X}`, i.e. :math:`1 / (1 - \text{frequency
+        response})`; it is infinite at :math:`\lambda = 0` (the constant signal).
+        """
+        lam = torch.as_tensor(lam, dtype=torch.get_default_dtype())
+        return 1.0 / ((1.0 + self.s) * lam - self.s * lam * lam)
+
+    def __repr__(self) -> str:
+        return f"{self.__class__.__name__}(s={self.s}, method={self.method!r})"
