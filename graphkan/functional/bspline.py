@@ -177,15 +177,110 @@ def local_basis(
     return first, torch.stack(values, dim=-1), deriv, inside
 
 
-def scatter_dense(first: Tensor, local: Tensor, inside: Tensor, num_bases: int) -> Tensor:
-    """Scatter local ``(rows, in, k+1)`` values into a dense ``(rows, in, num_bases)``."""
-    rows, in_features, width = local.shape
-    index = first.unsqueeze(-1) + torch.arange(width, device=first.device)
-    valid = (index >= 0) & (index < num_bases) & inside.unsqueeze(-1)
-    local = torch.where(valid, local, torch.zeros((), dtype=local.dtype, device=local.device))
-    dense = local.new_zeros(rows, in_features, num_bases)
-    # Dropped entries are zeros sent to a clamped index: scatter_add keeps them harmless.
-    return dense.scatter_add_(-1, index.clamp(0, num_bases - 1), local)
+def uniform_local_basis(
+    x: Tensor, grid: Tensor, order: int, *, derivative: bool = False
+) -> tuple[Tensor, list[Tensor], list[Tensor] | None]:
+    r""":func:`local_basis` for grids whose knots are equally spaced per feature.
+
+    With spacing :math:`h` every de Boor denominator is a multiple of :math:`h`, so the
+    values depend only on the position :math:`u \in [0, 1]` inside the span; for cubic
+    splines they are the four cardinal polynomials, evaluated directly. Inputs are
+    clamped to :math:`[t_0, t_{m-1}]`, where every real basis (and its derivative) is 0,
+    which reproduces the recursion outside the grid without a mask. Order must be >= 2
+    (for order 1 the derivative does not vanish at the ends).
+
+    Returns:
+        ``(first, values, derivatives)`` as in :func:`local_basis`, but with the
+        :math:`k + 1` values (and derivatives with respect to ``x``) as a list of
+        ``(rows, in)`` tensors, which saves stacking them.
+    """
+    num_knots = grid.size(1)
+    inv_step = 1.0 / (grid[:, 1] - grid[:, 0])
+    position = ((x - grid[:, 0]) * inv_step).clamp_(0, num_knots - 1)
+    span = position.floor().clamp_(max=num_knots - 2)
+    u = position - span
+    first = span.long() - order
+
+    deriv = None
+    if order == 3:
+        # B-spline weights of the cubic span: (1-u)^3/6, (3u^3-6u^2+4)/6,
+        # (-3u^3+3u^2+3u+1)/6, u^3/6; the third follows from the partition of unity.
+        v = 1.0 - u
+        u2, v2 = u * u, v * v
+        w0, w3 = v2 * v * (1.0 / 6.0), u2 * u * (1.0 / 6.0)
+        w1 = (u2 * (0.5 * u - 1.0)).add_(2.0 / 3.0)
+        w2 = 1.0 - w0 - w1 - w3
+        if derivative:
+            d0, d3 = v2 * (-0.5 * inv_step), u2 * (0.5 * inv_step)
+            d1 = u * (1.5 * u - 2.0) * inv_step
+            deriv = [d0, d1, -(d0 + d1 + d3), d3]
+        return first, [w0, w1, w2, w3], deriv
+
+    # General order: the de Boor triangle with denominators level * h (h cancels).
+    left = [u + (j - 1) for j in range(1, order + 1)]  # (x - t_{span+1-j}) / h
+    right = [j - u for j in range(1, order + 1)]  # (t_{span+j} - x) / h
+    values_list = [torch.ones_like(u)]
+    lower = values_list
+    for level in range(1, order + 1):
+        lower = values_list
+        saved = torch.zeros_like(u)
+        new: list[Tensor] = []
+        for r in range(level):
+            temp = values_list[r] * (1.0 / level)
+            new.append(saved + right[r] * temp)
+            saved = left[level - r - 1] * temp
+        new.append(saved)
+        values_list = new
+    if derivative:
+        # B'_{i,k} = (B_{i,k-1} - B_{i+1,k-1}) / h on a uniform grid.
+        zero = torch.zeros_like(u)
+        padded = [zero, *lower, zero]
+        deriv = [(padded[q] - padded[q + 1]) * inv_step for q in range(order + 1)]
+    return first, values_list, deriv
+
+
+def dense_from_local(first: Tensor, local: Tensor | list[Tensor], num_bases: int) -> Tensor:
+    """Scatter local values (``(rows, in, k+1)`` or k+1 ``(rows, in)``) into a dense
+    ``(rows, in, num_bases)``.
+
+    ``first`` may point below 0 or the last ``k`` values past ``num_bases`` ("virtual"
+    functions next to the grid's ends): the scatter goes to a buffer with ``k`` spare
+    columns per side, which are then cut off, so no index needs clamping or masking.
+    """
+    parts = local if isinstance(local, list) else list(local.unbind(-1))
+    order = len(parts) - 1
+    rows, in_features = first.shape
+    padded = parts[0].new_zeros(rows, in_features, num_bases + 2 * order)
+    index = (first + order).unsqueeze(-1)
+    for q, part in enumerate(parts):
+        padded.scatter_(-1, index + q, part.unsqueeze(-1))
+    return padded[..., order : order + num_bases]
+
+
+def is_uniform_grid(grid: Tensor, rtol: float = 1e-6) -> bool:
+    """Whether every feature's knots are equally spaced (then a faster basis applies)."""
+    steps = grid.diff(dim=-1)
+    return bool(torch.allclose(steps, steps[:, :1].expand_as(steps), rtol=rtol, atol=0.0))
+
+
+def basis_and_derivative(
+    x: Tensor, grid: Tensor, order: int, *, uniform: bool, values: bool = True,
+    derivative: bool = False,
+) -> tuple[Tensor | None, Tensor | None]:
+    """Dense basis and/or derivative of ``x`` (rows, in) as ``(rows, in, G + k)`` each."""
+    num_bases = grid.size(1) - order - 1
+    if uniform and order >= 2:
+        first, local, deriv = uniform_local_basis(x, grid, order, derivative=derivative)
+    else:
+        first, local, deriv, inside = local_basis(
+            x, _padded_grid(grid, order), order, derivative=derivative
+        )
+        mask = inside.unsqueeze(-1).to(local.dtype)
+        local = local * mask
+        deriv = deriv * mask if deriv is not None else None
+    dense = dense_from_local(first, local, num_bases) if values else None
+    dense_deriv = dense_from_local(first, deriv, num_bases) if deriv is not None else None
+    return dense, dense_deriv
 
 
 def _flatten(x: Tensor, grid: Tensor, order: int, check: bool) -> tuple[Tensor, tuple[int, ...]]:
@@ -220,8 +315,7 @@ def bspline_basis(x: Tensor, grid: Tensor, order: int, *, check: bool = True) ->
     flat, shape = _flatten(x, grid, order, check)
     num_bases = grid.size(1) - order - 1
     with torch.no_grad():
-        first, values, _, inside = local_basis(flat.detach(), _padded_grid(grid, order), order)
-        dense = scatter_dense(first, values, inside, num_bases)
+        dense, _ = basis_and_derivative(flat.detach(), grid, order, uniform=False)
     return dense.reshape(*shape, num_bases)
 
 
@@ -241,8 +335,7 @@ def bspline_basis_derivative(x: Tensor, grid: Tensor, order: int, *, check: bool
     flat, shape = _flatten(x, grid, order, check)
     num_bases = grid.size(1) - order - 1
     with torch.no_grad():
-        first, _, deriv, inside = local_basis(
-            flat.detach(), _padded_grid(grid, order), order, derivative=True
+        _, dense = basis_and_derivative(
+            flat.detach(), grid, order, uniform=False, values=False, derivative=True
         )
-        dense = scatter_dense(first, deriv, inside, num_bases)
     return dense.reshape(*shape, num_bases)

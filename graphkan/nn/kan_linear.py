@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.nn import Parameter
 
-from graphkan.functional.bspline import _padded_grid, bspline_basis, make_grid
+from graphkan.functional.bspline import bspline_basis, is_uniform_grid, make_grid
 from graphkan.nn._spline_linear import spline_linear
 
 _OUT_OF_GRID = ("ignore", "warn", "clamp")
@@ -152,6 +152,7 @@ class KANLinear(torch.nn.Module):
             self.grid.copy_(
                 make_grid(self.in_features, self.grid_size, self.spline_order, self.grid_range)
             )
+        self._uniform = True
         bound = 1.0 / math.sqrt(self.in_features)
         torch.nn.init.uniform_(self.base_weight, -self.scale_base * bound, self.scale_base * bound)
         if self.spline_scaler is not None:
@@ -203,9 +204,7 @@ class KANLinear(torch.nn.Module):
                         stacklevel=2,
                     )
         weight = self.scaled_spline_weight().reshape(self.out_features, -1)
-        spline = spline_linear(
-            spline_in, _padded_grid(self.grid, self.spline_order), weight, self.spline_order
-        )
+        spline = spline_linear(spline_in, self.grid, weight, self.spline_order, self._uniform)
         return (base + spline).reshape(*shape[:-1], self.out_features)
 
     # ------------------------------------------------------------------ grids
@@ -303,9 +302,15 @@ class KANLinear(torch.nn.Module):
         right = interior[:, -1:] + right_step * ramp
         return torch.cat([left, interior, right], dim=1)
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # A loaded grid may come from update_grid: re-detect which basis path applies.
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self._uniform = is_uniform_grid(self.grid)
+
     def _replace(self, grid: Tensor, coefficients: Tensor) -> None:
         like = self.spline_weight
         self.grid = grid.to(dtype=self.grid.dtype, device=self.grid.device).contiguous()
+        self._uniform = is_uniform_grid(self.grid)
         coefficients = coefficients.to(dtype=like.dtype, device=like.device).contiguous()
         if coefficients.shape == like.shape:
             like.copy_(coefficients)
