@@ -8,6 +8,7 @@ which only the reader's browser loads. Build strictly with
 
 from __future__ import annotations
 
+import re
 import sys
 from importlib import metadata
 from pathlib import Path
@@ -46,16 +47,14 @@ myst_heading_anchors = 3
 autodoc_member_order = "bysource"
 autodoc_typehints = "signature"
 autodoc_class_signature = "mixed"
+# A method without a docstring of its own is left out rather than shown with the generic
+# text of torch.nn.Module.forward.
+autodoc_inherit_docstrings = False
 napoleon_google_docstring = True
 napoleon_numpy_docstring = False
 napoleon_use_rtype = False
 # The layers follow PyG's house style, whose docstrings carry a "Shapes:" section.
 napoleon_custom_sections = ["Shapes"]
-
-# The PoseKAN and benchmark pages are written alongside the example and benchmarks; the
-# index picks them up by glob, and a glob that matches nothing (a checkout without them)
-# is not an error. Every other warning stays one.
-suppress_warnings = ["toc.empty_glob"]
 
 # -- HTML ----------------------------------------------------------------------------------
 html_theme = "alabaster"
@@ -67,3 +66,26 @@ html_theme_options = {
     "page_width": "1100px",
     "sidebar_width": "240px",
 }
+
+
+# -- optional pages -------------------------------------------------------------------------
+# The PoseKAN and benchmark pages are written alongside the example and the benchmarks; the
+# index's toctree picks them up with these glob entries. Sphinx warns about a glob that
+# matches nothing (and that warning cannot be suppressed by type), so an entry whose pages
+# do not exist in this checkout is dropped from the index before it is parsed. Every
+# warning stays an error.
+OPTIONAL_GLOBS = ("pose3d*", "benchmarks*")
+
+
+def _drop_empty_globs(app, docname: str, source: list[str]) -> None:
+    if docname != root_doc:
+        return
+    srcdir = Path(app.srcdir)
+    for pattern in OPTIONAL_GLOBS:
+        if not any(next(srcdir.glob(pattern + suffix), None) for suffix in source_suffix):
+            source[0] = re.sub(rf"^{re.escape(pattern)}[ \t]*\n", "", source[0], flags=re.M)
+
+
+def setup(app):
+    app.connect("source-read", _drop_empty_globs)
+    return {"parallel_read_safe": True}

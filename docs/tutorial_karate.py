@@ -27,35 +27,40 @@ import torch
 from torch import Tensor
 from torch_geometric.datasets import KarateClub
 
-from graphkan.nn import GraphKANConv, SpectralModulation
+from graphkan.nn import GraphKANConv, KANLinear, SpectralModulation
 
 STATIC = Path(__file__).resolve().parent / "_static"
 
 
 # [model]
 class KarateKAN(torch.nn.Module):
-    """Embedding, then two GraphKANConv layers that share the initial residual.
+    """An embedding, then two GraphKANConv layers: each computes KAN(P h + h).
 
-    Each layer computes KAN(P h + h0): h0, the embedded input, plays the role of the
-    initial features X in PoseKAN's update rule, so both layers see the raw signal.
+    Without ``x0`` a layer's residual is its own input h; PoseKAN instead passes the
+    network's input to every layer (``conv(h, edge_index, x0=h0)``).
     """
 
     def __init__(self, in_channels: int, hidden: int, num_classes: int, s: float = 0.2):
         super().__init__()
         self.embed = torch.nn.Linear(in_channels, hidden)
-        # tanh keeps the features inside the KAN grids (propagation + residual lies in
-        # [-2, 2]); outside a grid only the SiLU branch of a KAN layer is active.
-        self.conv1 = GraphKANConv(hidden, hidden, s=s, grid_size=5, grid_range=(-2.0, 2.0))
-        self.conv2 = GraphKANConv(hidden, num_classes, s=s, grid_size=5, grid_range=(-2.0, 2.0))
+        # tanh keeps the features inside the KAN grids ([-2, 2] here: the layer sees the
+        # sum P h + h); outside a grid only the SiLU branch of a KAN layer is active.
+        options = dict(s=s, grid_size=5, grid_range=(-2.0, 2.0))
+        self.conv1 = GraphKANConv(hidden, hidden, **options)
+        self.conv2 = GraphKANConv(hidden, num_classes, **options)
 
     def forward(self, x: Tensor, edge_index: Tensor) -> Tensor:
         h0 = torch.tanh(self.embed(x))
-        h = torch.tanh(self.conv1(h0, edge_index))  # x0 defaults to the layer's input
-        return self.conv2(h, edge_index, x0=h0)  # class logits
+        h = torch.tanh(self.conv1(h0, edge_index))
+        return self.conv2(h, edge_index)  # class logits
 
     def regularization_loss(self) -> Tensor:
         """The KAN sparsity penalty (L1 + entropy) of both layers."""
-        return self.conv1.kan.regularization_loss() + self.conv2.kan.regularization_loss()
+        return sum(
+            module.regularization_loss()
+            for module in self.modules()
+            if isinstance(module, KANLinear)
+        )
 
 
 # [/model]
