@@ -199,7 +199,9 @@ def uniform_local_basis(
     position = ((x - grid[:, 0]) * inv_step).clamp_(0, num_knots - 1)
     span = position.floor().clamp_(max=num_knots - 2)
     u = position - span
-    first = span.long() - order
+    # The long clamp only matters for NaN inputs (whose float clamp stays NaN): they get a
+    # valid index and NaN values, so their output row is NaN, as it should be.
+    first = span.long().clamp_(0, num_knots - 2) - order
 
     deriv = None
     if order == 3:
@@ -257,14 +259,24 @@ def dense_from_local(first: Tensor, local: Tensor | list[Tensor], num_bases: int
     return padded[..., order : order + num_bases]
 
 
-def is_uniform_grid(grid: Tensor, rtol: float = 1e-6) -> bool:
-    """Whether every feature's knots are equally spaced (then a faster basis applies)."""
+def is_uniform_grid(grid: Tensor) -> bool:
+    """Whether every feature's knots are equally spaced up to rounding in their dtype.
+
+    Only then may the uniform basis be used: it places the knots at ``t_0 + i h``, so
+    knots off those positions by more than rounding would shift the result.
+    """
     steps = grid.diff(dim=-1)
-    return bool(torch.allclose(steps, steps[:, :1].expand_as(steps), rtol=rtol, atol=0.0))
+    tolerance = 16 * torch.finfo(grid.dtype).eps * grid.abs().amax(dim=1, keepdim=True)
+    return bool(((steps - steps[:, :1]).abs() <= tolerance).all())
 
 
 def basis_and_derivative(
-    x: Tensor, grid: Tensor, order: int, *, uniform: bool, values: bool = True,
+    x: Tensor,
+    grid: Tensor,
+    order: int,
+    *,
+    uniform: bool,
+    values: bool = True,
     derivative: bool = False,
 ) -> tuple[Tensor | None, Tensor | None]:
     """Dense basis and/or derivative of ``x`` (rows, in) as ``(rows, in, G + k)`` each."""

@@ -26,7 +26,7 @@ class SplineLinearFunction(torch.autograd.Function):
         basis, _ = basis_and_derivative(x, grid, order, uniform=uniform)
         ctx.save_for_backward(x, grid, weight)
         ctx.order, ctx.uniform = order, uniform
-        return basis.reshape(x.size(0), -1) @ weight.t()
+        return basis.reshape(x.size(0), weight.size(1)) @ weight.t()
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -39,10 +39,10 @@ class SplineLinearFunction(torch.autograd.Function):
         )
         grad_weight = grad_x = None
         if basis is not None:
-            grad_weight = grad_out.t() @ basis.reshape(rows, -1)
+            grad_weight = grad_out.t() @ basis.reshape(rows, weight.size(1))
             del basis  # free it before the next (rows, in * n) product: lower peak memory
         if deriv is not None:
-            grad_basis = (grad_out @ weight).view(rows, in_features, -1)
+            grad_basis = (grad_out @ weight).view(rows, in_features, weight.size(1) // in_features)
             grad_x = torch.linalg.vecdot(grad_basis, deriv)
         return grad_x, None, grad_weight, None, None
 

@@ -302,6 +302,20 @@ class KANLinear(torch.nn.Module):
         right = interior[:, -1:] + right_step * ramp
         return torch.cat([left, interior, right], dim=1)
 
+    def _apply(self, fn, recurse=True):  # type: ignore[override]
+        super()._apply(fn, recurse)
+        if getattr(self, "_uniform", False):
+            # A cast (float32 -> float64, say) keeps the float32-rounded knots, which are
+            # no longer equally spaced in the new dtype: re-space them exactly, so the
+            # uniform and the general basis keep agreeing to rounding.
+            with torch.no_grad():
+                grid = self.grid
+                first = grid[:, :1].double()
+                step = (grid[:, -1:].double() - first) / (grid.size(1) - 1)
+                index = torch.arange(grid.size(1), dtype=torch.float64, device=grid.device)
+                grid.copy_(first + step * index)
+        return self
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
         # A loaded grid may come from update_grid: re-detect which basis path applies.
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
@@ -334,9 +348,10 @@ class KANLinear(torch.nn.Module):
         """
         magnitude = self.scaled_spline_weight().abs().mean(-1)
         l1 = magnitude.sum()
-        tiny = torch.finfo(magnitude.dtype).tiny
-        p = magnitude / l1.clamp_min(tiny)
-        entropy = -(p * p.clamp_min(tiny).log()).sum()
+        # The small constants keep value and gradient finite when every weight is 0 (a
+        # clamp at finfo.tiny would overflow 1/tiny^2 in the gradient).
+        p = magnitude / (l1 + 1e-12)
+        entropy = -(p * p.clamp_min(1e-12).log()).sum()
         return regularize_activation * l1 + regularize_entropy * entropy
 
     @torch.no_grad()
