@@ -299,7 +299,7 @@ def train(
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            loss_sum += float(loss) * len(idx)
+            loss_sum += float(loss.detach()) * len(idx)
             seen += len(idx)
             bar.set_postfix(loss=f"{loss_sum / seen:.5f}")
         bar.close()

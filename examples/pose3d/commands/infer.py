@@ -11,47 +11,6 @@ import numpy as np
 
 HELP = "Lift 2D keypoints (npz/JSON, pixels, COCO-17 or Human3.6M order) to 3D (npz/JSON/PNG)."
 
-COCO17_NAMES = (
-    "nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_shoulder",
-    "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hip",
-    "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
-)  # fmt: skip
-
-
-def coco17_to_h36m17(kp: np.ndarray) -> np.ndarray:
-    """Map COCO-17 keypoints ``(..., 17, 2)`` to the 17-joint Human3.6M layout.
-
-    Joints COCO lacks are derived: Hip = mid-hips, Thorax = mid-shoulders, Spine = midway
-    between them, Neck/Nose = nose, Head = the centre of eyes and ears (an approximation:
-    Human3.6M's head joint sits a little higher).
-    """
-    kp = np.asarray(kp, dtype=np.float32)
-    if kp.shape[-2:] != (17, 2):
-        raise ValueError(f"COCO-17 keypoints must have shape (..., 17, 2), got {kp.shape}")
-    hip = 0.5 * (kp[..., 11, :] + kp[..., 12, :])
-    thorax = 0.5 * (kp[..., 5, :] + kp[..., 6, :])
-    head = kp[..., 1:5, :].mean(axis=-2)
-    joints = [
-        hip,
-        kp[..., 12, :],
-        kp[..., 14, :],
-        kp[..., 16, :],
-        kp[..., 11, :],
-        kp[..., 13, :],
-        kp[..., 15, :],
-        0.5 * (hip + thorax),
-        thorax,
-        kp[..., 0, :],
-        head,
-        kp[..., 5, :],
-        kp[..., 7, :],
-        kp[..., 9, :],
-        kp[..., 6, :],
-        kp[..., 8, :],
-        kp[..., 10, :],
-    ]
-    return np.stack(joints, axis=-2)
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
@@ -64,14 +23,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--input",
         required=True,
         metavar="FILE",
-        help="npz or JSON with 'keypoints' (or 'keypoints_2d'): (T, J, 2) or "
-        "(J, 2) pixels, optional 'image_size' [w, h]",
+        help="npz or JSON with 'keypoints_2d' (or 'keypoints'): (T, J, 2) or (J, 2) pixels, "
+        "optional 'image_size' [w, h] and 'joint_order' ('h36m' or 'coco'); files of the "
+        "custom format (docs/pose3d_data.md) qualify",
     )
     parser.add_argument(
         "--layout",
         choices=("auto", "h36m", "coco17"),
         default="auto",
-        help="joint order of the input; auto: 16 joints = Human3.6M-16, 17 joints = --assume17",
+        help="joint order of the input; auto: the file's joint_order, else 16 joints = "
+        "Human3.6M-16 and 17 joints = --assume17",
     )
     parser.add_argument(
         "--assume17",
@@ -103,8 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="outputs/infer", metavar="DIR", help="output folder")
 
 
-def read_keypoints(path: str | Path) -> tuple[np.ndarray, tuple[int, int] | None]:
-    """Keypoints ``(T, J, 2)`` in pixels and the image size stored with them (if any)."""
+def read_keypoints(path: str | Path) -> tuple[np.ndarray, tuple[int, int] | None, str | None]:
+    """Keypoints ``(T, J, 2)`` in pixels, and the image size and joint order stored with them."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"input file not found: {path}")
@@ -115,7 +76,7 @@ def read_keypoints(path: str | Path) -> tuple[np.ndarray, tuple[int, int] | None
         store = json.loads(path.read_text())
     else:
         raise ValueError(f"input must be .npz or .json, got {path.name!r}")
-    key = next((k for k in ("keypoints", "keypoints_2d") if k in store), None)
+    key = next((k for k in ("keypoints_2d", "keypoints") if k in store), None)
     if key is None:
         raise ValueError(
             f"{path} has no 'keypoints' or 'keypoints_2d' entry; found {sorted(store)}"
@@ -126,7 +87,14 @@ def read_keypoints(path: str | Path) -> tuple[np.ndarray, tuple[int, int] | None
     if kp.ndim != 3 or kp.shape[-1] != 2:
         raise ValueError(f"keypoints must have shape (T, J, 2) or (J, 2), got {kp.shape}")
     size = store.get("image_size")
-    return kp, (None if size is None else (int(np.ravel(size)[0]), int(np.ravel(size)[1])))
+    if size is not None:
+        size = np.ravel(np.asarray(size))
+        if size.shape != (2,) or (size <= 0).any():
+            raise ValueError(f"image_size must be (w, h) > 0, got {store['image_size']}")
+        size = (int(size[0]), int(size[1]))
+    order = store.get("joint_order")
+    order = None if order is None else {"coco": "coco17"}.get(str(order), str(order))
+    return kp, size, order
 
 
 def to_model_layout(
@@ -144,8 +112,13 @@ def to_model_layout(
                 f"(Human3.6M-16) or 17 (Human3.6M-17 or COCO-17)"
             )
     if layout == "coco17":
-        kp = coco17_to_h36m17(kp)
-        j = 17
+        from examples.pose3d.datasets.coco import coco_to_h36m
+
+        if j != 17:
+            raise ValueError(f"COCO-17 input needs 17 joints, got {j}")
+        return coco_to_h36m(kp, num_joints).astype(np.float32)
+    if layout != "h36m":
+        raise ValueError(f"layout must be 'h36m' or 'coco17', got {layout!r}")
     if j == num_joints:
         return kp
     if j == 17 and num_joints == 16:
@@ -162,7 +135,7 @@ def main(args: argparse.Namespace) -> int:
     from examples.pose3d.trainer import load_trained_model, predict
 
     model, config, _ = load_trained_model(args.checkpoint)
-    kp_px, size = read_keypoints(args.input)
+    kp_px, size, order = read_keypoints(args.input)
     if args.image_size is not None:
         size = tuple(args.image_size)
     if size is None:
@@ -170,7 +143,8 @@ def main(args: argparse.Namespace) -> int:
             "the image size is unknown: pass --image-size W H or store "
             "'image_size' in the input file"
         )
-    kp_px = to_model_layout(kp_px, args.layout, config.num_joints, args.assume17)
+    layout = order if args.layout == "auto" and order else args.layout
+    kp_px = to_model_layout(kp_px, layout, config.num_joints, args.assume17)
     kp = np.asarray(normalize_screen_coordinates(kp_px, w=size[0], h=size[1]), dtype=np.float32)
     skeleton = get_skeleton(config.num_joints)
     flip = config.flip_test if args.flip_test is None else args.flip_test
