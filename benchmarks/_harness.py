@@ -1,0 +1,423 @@
+"""Shared machinery for the benchmark scripts: timing, memory, environment, output.
+
+Timing is *interleaved*: every repetition runs each method once, round-robin, with the
+starting method rotated from one round to the next. On a shared machine the load then
+falls on all methods alike, so the ratios between them stay meaningful even when the
+absolute times drift. Each sample repeats its method ``number`` times, chosen so one
+sample lasts at least ``min_sample_s`` (the clock's resolution and Python's overhead
+then do not matter), and reports the time per call.
+
+Peak memory is read from the torch profiler's allocator events (``profile_memory=True``):
+every allocation and free made through c10's CPU allocator, including those of
+``torch.compile``-generated code, in time order. The peak of their running sum is the
+largest amount of tensor memory the step held *on top of* what was alive before it
+(inputs and parameters), which is what a training step costs beyond its inputs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+
+
+def set_threads(threads: int) -> int:
+    """Pin torch's intra-op (and, where still possible, inter-op) thread pools.
+
+    Args:
+        threads: Number of intra-op threads (must be >= 1).
+
+    Returns:
+        The thread count torch reports afterwards.
+    """
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, received {threads}")
+    torch.set_num_threads(threads)
+    # Only settable before the first parallel work; the intra-op count is what matters.
+    with contextlib.suppress(RuntimeError):
+        torch.set_num_interop_threads(threads)
+    return torch.get_num_threads()
+
+
+def cpu_model() -> str:
+    """The CPU's model name (from /proc/cpuinfo on Linux, else ``platform``)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def package_version(name: str) -> str | None:
+    """Installed version of a distribution, or None when it is not installed."""
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def git_commit() -> str | None:
+    """The repository's HEAD commit (with ``-dirty`` when tracked files changed)."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
+            text=True, timeout=10, check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", "graphkan"],
+            cwd=root, capture_output=True, text=True, timeout=10, check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("-dirty" if dirty else "")
+
+
+def env_info(threads: int, packages: Sequence[str], argv: Sequence[str]) -> dict[str, Any]:
+    """Everything needed to interpret (and reproduce) a run.
+
+    Args:
+        threads: The thread count in force.
+        packages: Distribution names whose versions to record (None = not installed).
+        argv: The command line of the run.
+
+    Returns:
+        A JSON-serialisable dictionary.
+    """
+    return {
+        "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+        "command": " ".join(["python", *argv]),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cpu": cpu_model(),
+        "logical_cpus": os.cpu_count(),
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "torch_threads": threads,
+        "torch": torch.__version__,
+        "versions": {name: package_version(name) for name in packages},
+        "git_commit": git_commit(),
+    }
+
+
+@dataclass
+class Stats:
+    """Summary of one method's per-call times, in seconds.
+
+    Attributes:
+        median: Median time per call.
+        q1: First quartile.
+        q3: Third quartile.
+        n: Number of samples.
+        number: Calls per sample.
+        samples: The raw per-call times, one per sample.
+    """
+
+    median: float
+    q1: float
+    q3: float
+    n: int
+    number: int
+    samples: list[float] = field(default_factory=list)
+
+    @property
+    def iqr(self) -> float:
+        """Interquartile range (q3 - q1)."""
+        return self.q3 - self.q1
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form, with milliseconds alongside the raw seconds."""
+        out = asdict(self)
+        out.update(median_ms=self.median * 1e3, iqr_ms=self.iqr * 1e3)
+        return out
+
+
+def summarize(samples: Sequence[float], number: int) -> Stats:
+    """Median and quartiles of a list of per-call times.
+
+    Args:
+        samples: Per-call times in seconds (at least one).
+        number: Calls per sample (recorded only).
+
+    Returns:
+        The summary.
+    """
+    if not samples:
+        raise ValueError("summarize needs at least one sample, received none")
+    data = sorted(samples)
+    if len(data) >= 2:
+        q1, _, q3 = statistics.quantiles(data, n=4, method="inclusive")
+    else:
+        q1 = q3 = data[0]
+    return Stats(statistics.median(data), q1, q3, len(data), number, list(samples))
+
+
+def _time_once(fn: Callable[[], Any], number: int) -> float:
+    start = time.perf_counter()
+    for _ in range(number):
+        fn()
+    return (time.perf_counter() - start) / number
+
+
+def interleaved(
+    methods: dict[str, Callable[[], Any]],
+    reps: int,
+    warmup: int = 2,
+    min_sample_s: float = 0.02,
+    max_total_s: float | None = None,
+    min_reps: int = 3,
+    slow_s: float = 1.0,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Stats]:
+    """Time several zero-argument callables round-robin.
+
+    Args:
+        methods: Name -> callable doing one unit of work (e.g. one forward+backward).
+        reps: Target number of samples per method.
+        warmup: Untimed calls of each method first (compilation, caches, allocator);
+            at least one.
+        min_sample_s: Each sample repeats its callable until it lasts this long.
+        max_total_s: If given, ``reps`` is lowered (not below ``min_reps``) so the timed
+            part is expected to take at most this long.
+        min_reps: Lower bound on the number of samples.
+        slow_s: After two warm-up calls, a method slower than this is not warmed further.
+        log: Optional progress printer.
+
+    Returns:
+        Name -> Stats of the time per call.
+    """
+    names = list(methods)
+    if not names:
+        return {}
+    # Warm-up, timed: the last warm-up call calibrates the sample length. A method whose
+    # (post-compilation) call is already slow skips the remaining warm-ups.
+    warm: dict[str, list[float]] = {name: [] for name in names}
+    for _ in range(max(warmup, 1)):
+        for name in names:
+            if len(warm[name]) >= 2 and warm[name][-1] > slow_s:
+                continue
+            warm[name].append(_time_once(methods[name], 1))
+    single = {name: warm[name][-1] for name in names}
+    number = {
+        name: max(1, min(10_000, math.ceil(min_sample_s / max(t, 1e-7))))
+        for name, t in single.items()
+    }
+    per_round = sum(single[n] * number[n] for n in names)
+    if max_total_s is not None and per_round * reps > max_total_s:
+        reps = max(min_reps, int(max_total_s / max(per_round, 1e-9)))
+    samples: dict[str, list[float]] = {name: [] for name in names}
+    gc_was_enabled = gc.isenabled()
+    try:
+        for r in range(reps):
+            gc.collect()
+            gc.disable()  # a collection inside one method's sample would bias it alone
+            order = names[r % len(names):] + names[: r % len(names)]
+            for name in order:
+                samples[name].append(_time_once(methods[name], number[name]))
+            if gc_was_enabled:
+                gc.enable()
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    stats = {name: summarize(samples[name], number[name]) for name in names}
+    if log is not None:
+        for name in names:
+            s = stats[name]
+            log(f"    {name:<38s} {s.median * 1e3:10.3f} ms  (IQR {s.iqr * 1e3:.3f}, "
+                f"n={s.n}x{s.number})")
+    return stats
+
+
+def peak_memory_bytes(step: Callable[[], Any]) -> int:
+    """Peak extra tensor memory (bytes) that one call of ``step`` holds on the CPU.
+
+    Args:
+        step: The work to measure. Whatever it returns is dropped before the profiler
+            stops, so outputs that the step keeps alive are still counted at their peak.
+
+    Returns:
+        The maximum of the running sum of allocator events during the call (0 if none).
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    gc.collect()
+    with _silenced_stderr(), profile(activities=[ProfilerActivity.CPU],
+                                     profile_memory=True) as prof:
+        step()
+    events = [e for e in prof.profiler.kineto_results.events() if e.name() == "[memory]"]
+    events.sort(key=lambda e: e.start_ns())
+    current = peak = 0
+    for event in events:
+        # Only CPU allocations matter here (this is a CPU benchmark).
+        current += event.nbytes()
+        peak = max(peak, current)
+    return peak
+
+
+@contextlib.contextmanager
+def _silenced_stderr() -> Any:
+    """Mute file descriptor 2 (kineto prints start/stop lines there from C++)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
+def max_rel_err(value: torch.Tensor, reference: torch.Tensor) -> float:
+    """max|value - reference| / max|reference| (in float64; inf on a shape mismatch)."""
+    if tuple(value.shape) != tuple(reference.shape):
+        return math.inf
+    ref = reference.detach().to(torch.float64)
+    scale = ref.abs().max().item()
+    err = (value.detach().to(torch.float64) - ref).abs().max().item()
+    return err / scale if scale > 0 else err
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A GitHub/MyST pipe table."""
+    def cell(v: Any) -> str:
+        return str(v).replace("|", "\\|")
+
+    lines = ["| " + " | ".join(cell(h) for h in headers) + " |",
+             "|" + "|".join("---" for _ in headers) + "|"]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def fmt_ms(seconds: float | None) -> str:
+    """Milliseconds with about three significant digits ('—' for missing)."""
+    if seconds is None or not math.isfinite(seconds):
+        return "—"
+    ms = seconds * 1e3
+    if ms >= 100:
+        return f"{ms:.0f}"
+    if ms >= 10:
+        return f"{ms:.1f}"
+    if ms >= 1:
+        return f"{ms:.2f}"
+    return f"{ms:.3f}"
+
+
+def fmt_ratio(value: float | None) -> str:
+    """A ratio such as '1.07×' ('—' for missing)."""
+    if value is None or not math.isfinite(value):
+        return "—"
+    return f"{value:.2f}×" if value < 100 else f"{value:.0f}×"
+
+
+def env_markdown(env: dict[str, Any]) -> str:
+    """A short bullet list describing the machine and software of a run."""
+    versions = ", ".join(f"{k} {v}" for k, v in env["versions"].items() if v is not None)
+    missing = ", ".join(k for k, v in env["versions"].items() if v is None)
+    lines = [
+        f"- command: `{env['command']}`",
+        f"- date (UTC): {env['date_utc']}; git: {env.get('git_commit')}",
+        f"- CPU: {env['cpu']} ({env['logical_cpus']} logical CPUs, load average at start "
+        f"{', '.join(f'{x:.2f}' for x in env['load_average'] or [])}); "
+        f"torch threads: {env['torch_threads']}",
+        f"- python {env['python']}, torch {env['torch']}; {versions}",
+    ]
+    if missing:
+        lines.append(f"- not installed: {missing}")
+    return "\n".join(lines)
+
+
+def write_json(path: Path, payload: dict[str, Any]) -> None:
+    """Write ``payload`` as indented JSON (creating the folder)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump(payload, fh, indent=1, default=_json_default)
+        fh.write("\n")
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, Stats):
+        return obj.to_dict()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    raise TypeError(f"cannot serialise {type(obj).__name__}")
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write a text file (creating the folder)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text if text.endswith("\n") else text + "\n", encoding="utf-8")
+
+
+def plot_loglog(
+    path: Path,
+    panels: Sequence[tuple[str, dict[str, list[tuple[float, float]]]]],
+    xlabel: str,
+    ylabel: str,
+    suptitle: str,
+    xticklabels: dict[float, str] | None = None,
+) -> None:
+    """Save a row of log-log panels, one line per method.
+
+    Args:
+        path: Output PNG path.
+        panels: (title, {method: [(x, y), ...]}) per panel.
+        xlabel: X-axis label.
+        ylabel: Y-axis label.
+        suptitle: Figure title.
+        xticklabels: Optional x position -> label for the ticks.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 5.0), squeeze=False)
+    markers = "os^vD<>pPX*h"
+    for ax, (title, series) in zip(axes[0], panels, strict=True):
+        for i, (method, points) in enumerate(series.items()):
+            pts = sorted(p for p in points if p[1] is not None and p[1] > 0)
+            if not pts:
+                continue
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=markers[i % len(markers)],
+                    label=method, linestyle="--" if "compile" in method else "-")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_title(title)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(True, which="both", alpha=0.3)
+        if xticklabels:
+            ax.set_xticks(list(xticklabels))
+            ax.set_xticklabels(list(xticklabels.values()), rotation=30, fontsize=8)
+            ax.minorticks_off()
+        ax.legend(fontsize=7)
+    fig.suptitle(suptitle)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def log_to_stderr(message: str) -> None:
+    """Progress output that does not mix with a piped result."""
+    print(message, file=sys.stderr, flush=True)

@@ -1,0 +1,608 @@
+"""Benchmark of the spectral propagation ``P @ x`` with ``P = (1 - s) Â + s Â²``.
+
+``Â = D^-1/2 A D^-1/2`` is the symmetrically normalised adjacency (no self loops). Sizes go
+from skeleton batches (one 16-joint graph shared by ``B`` samples, ``x`` of shape
+``[B, 16, F]``) to large random graphs (100k nodes / 1M edges and 1M nodes / 10M edges,
+``x`` of shape ``[N, F]``). Methods:
+
+- ``graphkan auto`` / ``graphkan dense`` / ``graphkan sparse``: ``SpectralModulation``
+  (``cached=True``, the graph is static) with ``method=`` forced or automatic;
+- ``dense P (precomputed)``: ``P`` built once as a dense matrix, then one broadcast
+  ``torch.matmul`` (the reference for skeleton batches);
+- ``torch.sparse CSR x2``: ``Â`` as a CSR matrix (block-diagonal for batches), two
+  ``torch.sparse.mm`` products; backward = two products with a CSR ``Â^T`` built once
+  (the reference for large graphs);
+- ``torch.sparse CSR x2 (plain autograd)``: the same products with torch's own backward,
+  which re-sorts ``Â`` into ``Â^T`` on every call (what a user gets by default);
+- ``PyG gather/scatter``: a two-propagate ``MessagePassing`` written here, which
+  materialises one message per edge, eager and under ``torch.compile``.
+
+Every method is first checked against an independent float64 scipy computation (output
+and input gradient, relative error <= 1e-5); a method that disagrees is not timed. Then
+forward (under ``no_grad``) and forward+backward (``x`` requires grad, ``y.backward(g)``)
+are timed round-robin. Dense methods are skipped where their estimated memory exceeds
+``--memory-budget-gib`` (a dense ``Â`` of a 100k-node graph needs 37 GiB).
+
+Run ``python benchmarks/propagation.py --help`` for the options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+try:  # imported as benchmarks.propagation (tests) or run as a script
+    from benchmarks import _harness as H
+except ImportError:  # pragma: no cover - script mode
+    import _harness as H  # type: ignore[no-redef]
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
+from torch_geometric.nn import MessagePassing  # noqa: E402
+
+# The 16-joint Human3.6M tree (hip, right leg, left leg, spine, thorax, head, left arm,
+# right arm): parent of each joint, -1 for the root. 15 bones.
+SKELETON_PARENTS = [-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 8, 10, 11, 8, 13, 14]
+
+REL_TOL = 1e-5
+GIB = 1024**3
+ALL_METHODS = [
+    "graphkan auto",
+    "graphkan dense",
+    "graphkan sparse",
+    "dense P (precomputed)",
+    "torch.sparse CSR x2",
+    "torch.sparse CSR x2 (plain autograd)",
+    "PyG gather/scatter",
+    "PyG gather/scatter (compiled)",
+]
+MODES = {"fwd": "forward", "fwdbwd": "forward+backward"}
+
+
+class SkipMethodError(Exception):
+    """A method that cannot or should not run at this size (the message says why)."""
+
+
+@dataclass
+class Case:
+    """One benchmarked size.
+
+    Attributes:
+        kind: "skeleton" (one small graph shared by a batch) or "random".
+        nodes: Nodes of the graph (J for a skeleton, N for a random graph).
+        batch: Samples per batch (skeleton) or None.
+        target_edges: Directed edges requested for a random graph (both directions).
+        features: Feature width F.
+    """
+
+    kind: str
+    nodes: int
+    batch: int | None
+    target_edges: int
+    features: int
+    edge_index: torch.Tensor = field(default=None, repr=False)  # type: ignore[assignment]
+
+    @property
+    def name(self) -> str:
+        if self.kind == "skeleton":
+            return f"skeleton J={self.nodes} B={self.batch} F={self.features}"
+        return f"graph N={_si(self.nodes)} E={_si(self.num_edges)} F={self.features}"
+
+    @property
+    def short(self) -> str:
+        if self.kind == "skeleton":
+            return f"B={_si(self.batch)}"
+        return f"{_si(self.nodes)}/{_si(self.num_edges)}"
+
+    @property
+    def total_nodes(self) -> int:
+        return self.nodes * (self.batch or 1)
+
+    @property
+    def num_edges(self) -> int:
+        return int(self.edge_index.shape[1]) if self.edge_index is not None else self.target_edges
+
+    def x_shape(self) -> tuple[int, ...]:
+        if self.kind == "skeleton":
+            return (self.batch, self.nodes, self.features)
+        return (self.nodes, self.features)
+
+
+def _si(n: int | None) -> str:
+    if n is None:
+        return "-"
+    for unit, div in (("M", 10**6), ("k", 10**3)):
+        if n >= div and n % (div // 10) == 0:
+            value = n / div
+            return f"{value:g}{unit}"
+        if n >= div:
+            return f"{n / div:.2f}{unit}"
+    return str(n)
+
+
+def parse_size(spec: str, features: int | None) -> Case:
+    """Parse ``skeleton:B`` or ``random:N:E`` (E = directed edges) into a Case."""
+    parts = spec.split(":")
+    try:
+        if parts[0] == "skeleton" and len(parts) == 2:
+            return Case("skeleton", len(SKELETON_PARENTS), int(parts[1]), 0, features or 240)
+        if parts[0] == "random" and len(parts) == 3:
+            return Case("random", int(float(parts[1])), None, int(float(parts[2])), features or 64)
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(
+        f"size must look like 'skeleton:B' or 'random:N:E', received {spec!r}")
+
+
+def default_cases(quick: bool) -> list[Case]:
+    """The sizes issue 3 asks for (the 1M/10M graph only in the full run)."""
+    sizes = ["skeleton:64", "skeleton:1024"] if quick else [
+        "skeleton:64", "skeleton:1024", "skeleton:16384", "random:1e5:1e6", "random:1e6:1e7"]
+    if quick:
+        sizes.append("random:1e4:1e5")
+    return [parse_size(s, None) for s in sizes]
+
+
+def build_graph(case: Case, seed: int) -> None:
+    """Fill ``case.edge_index`` (both directions, no self loops, no duplicates)."""
+    if case.kind == "skeleton":
+        bones = [(c, p) for c, p in enumerate(SKELETON_PARENTS) if p >= 0]
+        src = [c for c, p in bones] + [p for c, p in bones]
+        dst = [p for c, p in bones] + [c for c, p in bones]
+        case.edge_index = torch.tensor([src, dst], dtype=torch.long)
+        return
+    gen = torch.Generator().manual_seed(seed)
+    n = case.nodes
+    pairs = torch.randint(0, n, (2, case.target_edges // 2), generator=gen)
+    pairs = pairs[:, pairs[0] != pairs[1]]
+    both = torch.cat([pairs, pairs.flip(0)], dim=1)
+    # Coalesce: sort by (target, source) key and drop duplicates; CSR-friendly order.
+    key = torch.unique(both[1] * n + both[0])
+    case.edge_index = torch.stack([key % n, key // n])
+
+
+def edge_norm(edge_index: torch.Tensor, num_nodes: int,
+              dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``D^-1/2 A D^-1/2`` edge weights (isolated nodes get 0, as in PyG's gcn_norm)."""
+    row, col = edge_index
+    deg = torch.zeros(num_nodes, dtype=dtype).index_add_(0, col, torch.ones(col.numel(),
+                                                                            dtype=dtype))
+    dinv = deg.pow(-0.5)
+    dinv.masked_fill_(torch.isinf(dinv), 0.0)
+    return dinv[row] * dinv[col]
+
+
+class TwoHopGatherScatter(MessagePassing):
+    """``P x`` as two PyG propagations of ``w_ij x_j`` (gather, multiply, scatter-add).
+
+    The textbook MessagePassing formulation: each propagate materialises an
+    ``[..., E, F]`` message tensor. Used as the reference of "what PyG does by default".
+
+    Args:
+        s: Weight of the two-hop term (default: 0.2).
+    """
+
+    def __init__(self, s: float = 0.2) -> None:
+        super().__init__(aggr="add", node_dim=-2)
+        self.s = s
+
+    def forward(self, x: torch.Tensor, edge_index: torch.Tensor,
+                edge_weight: torch.Tensor) -> torch.Tensor:
+        t = self.propagate(edge_index, x=x, edge_weight=edge_weight)
+        u = self.propagate(edge_index, x=t, edge_weight=edge_weight)
+        return (1.0 - self.s) * t + self.s * u
+
+    def message(self, x_j: torch.Tensor, edge_weight: torch.Tensor) -> torch.Tensor:
+        return edge_weight.view(-1, 1) * x_j
+
+
+# ----------------------------------------------------------------------------- reference
+def scipy_reference(case: Case, s: float, x: np.ndarray, g: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Float64 ``P x`` and ``P^T g`` computed with scipy only (independent of torch ops)."""
+    import scipy.sparse as sp
+
+    ei = case.edge_index.numpy()
+    n = case.nodes
+    ones = np.ones(ei.shape[1])
+    deg = np.bincount(ei[1], weights=ones, minlength=n)
+    with np.errstate(divide="ignore"):
+        dinv = np.where(deg > 0, 1.0 / np.sqrt(deg), 0.0)
+    # Message j -> i lands in row i: the matrix is indexed (target, source).
+    a = sp.csr_matrix((dinv[ei[0]] * dinv[ei[1]], (ei[1], ei[0])), shape=(n, n))
+    if case.kind == "skeleton":
+        ad = a.toarray()
+        p = (1 - s) * ad + s * ad @ ad
+        return np.einsum("ij,bjf->bif", p, x), np.einsum("ji,bjf->bif", p, g)
+    at = a.T.tocsr()
+
+    def apply(m: Any, v: np.ndarray) -> np.ndarray:
+        t = m @ v
+        return (1 - s) * t + s * (m @ t)
+
+    return apply(a, x), apply(at, g)
+
+
+# ----------------------------------------------------------------------------- methods
+def _csr_pair(edge_index: torch.Tensor, num_nodes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``Â`` (rows = targets) and ``Â^T`` as float32 CSR matrices."""
+    w = edge_norm(edge_index, num_nodes)
+    size = (num_nodes, num_nodes)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "CSR support is in beta" etc.
+        adj = torch.sparse_coo_tensor(edge_index.flip(0), w, size).coalesce().to_sparse_csr()
+        adj_t = torch.sparse_coo_tensor(edge_index, w, size).coalesce().to_sparse_csr()
+    return adj, adj_t
+
+
+class _SpMMCachedTranspose(torch.autograd.Function):
+    """``adj @ x`` whose backward is ``adj_t @ g`` with a transpose built once, not per call."""
+
+    @staticmethod
+    def forward(ctx: Any, adj: torch.Tensor, adj_t: torch.Tensor, x: torch.Tensor
+                ) -> torch.Tensor:
+        ctx.adj_t = adj_t
+        return torch.sparse.mm(adj, x)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[None, None, torch.Tensor]:
+        return None, None, torch.sparse.mm(ctx.adj_t, grad)
+
+
+def make_method(name: str, case: Case, s: float, budget_bytes: float, mode: str
+                ) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Build one method for one case; raises SkipMethodError with a reason when it cannot run.
+
+    Returns:
+        A function ``x -> P x`` (3-D ``x`` for skeleton batches, 2-D otherwise).
+    """
+    n, f, b = case.nodes, case.features, case.batch or 1
+    edge_index = case.edge_index
+    act = case.total_nodes * f * 4  # one activation tensor
+    if name.startswith("graphkan"):
+        try:
+            from graphkan.nn import SpectralModulation
+        except ImportError as exc:
+            raise SkipMethodError(f"graphkan not importable ({exc})") from exc
+        method = name.split()[1]
+        if method == "dense" and 3 * n * n * 4 + 4 * act > budget_bytes:
+            raise SkipMethodError(f"dense N x N needs ~{3 * n * n * 4 / GIB:.1f} GiB > budget")
+        module = SpectralModulation(s=s, cached=True, method=method)
+        return lambda x: module(x, edge_index)
+    if name == "dense P (precomputed)":
+        if 3 * n * n * 4 + 4 * act > budget_bytes:
+            raise SkipMethodError(f"dense N x N needs ~{3 * n * n * 4 / GIB:.1f} GiB > budget")
+        a = torch.zeros(n, n)
+        a.index_put_((edge_index[1], edge_index[0]), edge_norm(edge_index, n), accumulate=True)
+        p = (1 - s) * a + s * (a @ a)
+        del a
+        return lambda x: torch.matmul(p, x)
+    if name.startswith("torch.sparse CSR x2"):
+        ei, total = edge_index, n
+        if case.kind == "skeleton":  # block-diagonal adjacency of the whole batch
+            offsets = (torch.arange(b) * n).repeat_interleave(ei.shape[1])
+            ei = ei.repeat(1, b) + offsets
+            total = n * b
+        adj, adj_t = _csr_pair(ei, total)
+        shape = case.x_shape()
+        if name.endswith("(plain autograd)"):
+            def spmm(h: torch.Tensor) -> torch.Tensor:
+                return torch.sparse.mm(adj, h)
+        else:
+            def spmm(h: torch.Tensor) -> torch.Tensor:
+                return _SpMMCachedTranspose.apply(adj, adj_t, h)
+
+        def csr(x: torch.Tensor) -> torch.Tensor:
+            t = spmm(x.reshape(total, f))
+            return t.mul(1.0 - s).add_(spmm(t), alpha=s).view(shape)
+
+        return csr
+    if name.startswith("PyG gather/scatter"):
+        # One [B, E, F] message tensor per propagate; backward keeps them alive.
+        need = (2 if mode == "fwd" else 4) * b * case.num_edges * f * 4 + 4 * act
+        if need > budget_bytes:
+            raise SkipMethodError(f"messages need ~{need / GIB:.1f} GiB > budget")
+        w = edge_norm(edge_index, n)
+        module = TwoHopGatherScatter(s)
+        if name.endswith("(compiled)"):
+            compiled = torch.compile(module)
+            return lambda x: compiled(x, edge_index, w)
+        return lambda x: module(x, edge_index, w)
+    raise ValueError(f"unknown method {name!r}; expected one of {ALL_METHODS}")
+
+
+# ----------------------------------------------------------------------------- running
+def run_case(case: Case, methods: list[str], args: argparse.Namespace,
+             log: Callable[[str], None]) -> dict[str, Any]:
+    """Verify and time all methods on one case."""
+    torch._dynamo.reset()  # fresh compile caches for each size (static shapes)
+    t0 = time.perf_counter()
+    build_graph(case, args.seed)
+    log(f"== {case.name}  (graph built in {time.perf_counter() - t0:.1f} s)")
+    gen = torch.Generator().manual_seed(args.seed + 1)
+    x = torch.randn(case.x_shape(), generator=gen)
+    g = torch.randn(case.x_shape(), generator=gen)
+    t0 = time.perf_counter()
+    y_ref, gx_ref = scipy_reference(case, args.s, x.double().numpy(), g.double().numpy())
+    y_ref, gx_ref = torch.from_numpy(y_ref), torch.from_numpy(gx_ref)
+    log(f"   float64 scipy reference in {time.perf_counter() - t0:.1f} s")
+    budget = args.memory_budget_gib * GIB
+    result: dict[str, Any] = {
+        "name": case.name, "short": case.short, "kind": case.kind, "nodes": case.nodes,
+        "batch": case.batch, "edges": case.num_edges, "features": case.features,
+        "total_nodes": case.total_nodes, "methods": {},
+    }
+    for mode in args.modes:
+        fns: dict[str, Callable[[], Any]] = {}
+        for name in methods:
+            entry = result["methods"].setdefault(
+                name, {"skipped": {}, "rel_err": {}, "stats": {}})
+            try:
+                fn = make_method(name, case, args.s, budget, mode)
+                if mode == "fwd":
+                    with torch.no_grad():
+                        err = H.max_rel_err(fn(x), y_ref)
+                else:
+                    xr = x.detach().requires_grad_(True)
+                    fn(xr).backward(g)
+                    err = H.max_rel_err(xr.grad, gx_ref)
+            except SkipMethodError as exc:
+                entry["skipped"][mode] = str(exc)
+                log(f"   skip {name} [{mode}]: {exc}")
+                continue
+            except Exception as exc:  # a broken method is reported, not fatal
+                entry["skipped"][mode] = f"error: {type(exc).__name__}: {exc}"
+                log(f"   ERROR {name} [{mode}]: {type(exc).__name__}: {exc}")
+                continue
+            entry["rel_err"][mode] = err
+            if not err <= REL_TOL:
+                entry["skipped"][mode] = f"numerics: rel. error {err:.2e} > {REL_TOL:g}"
+                log(f"   NUMERICS {name} [{mode}]: rel. error {err:.2e}")
+                continue
+            fns[name] = _step(fn, x, g, mode)
+        log(f"   timing {MODES[mode]}: {len(fns)} methods")
+        stats = H.interleaved(fns, reps=args.reps, warmup=args.warmup,
+                              min_sample_s=args.min_sample_ms / 1e3,
+                              max_total_s=args.max_seconds_per_case, log=log)
+        for name, st in stats.items():
+            result["methods"][name]["stats"][mode] = st
+        fns.clear()
+    ref = "dense P (precomputed)" if case.kind == "skeleton" else "torch.sparse CSR x2"
+    result["reference"] = ref
+    for entry in result["methods"].values():
+        entry["ratio"] = {}
+        for mode in args.modes:
+            mine, base = entry["stats"].get(mode), result["methods"].get(ref, {}).get(
+                "stats", {}).get(mode)
+            entry["ratio"][mode] = mine.median / base.median if mine and base else None
+    return result
+
+
+def _step(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, g: torch.Tensor,
+          mode: str) -> Callable[[], Any]:
+    if mode == "fwd":
+        def forward() -> None:
+            with torch.no_grad():
+                fn(x)
+        return forward
+    xr = x.detach().requires_grad_(True)
+
+    def forward_backward() -> None:
+        xr.grad = None
+        fn(xr).backward(g)
+    return forward_backward
+
+
+# ----------------------------------------------------------------------------- goals
+def _median(case: dict[str, Any], method: str, mode: str) -> float | None:
+    st = case["methods"].get(method, {}).get("stats", {}).get(mode)
+    return st.median if st is not None else None
+
+
+def evaluate_goals(cases: list[dict[str, Any]], modes: list[str]) -> list[dict[str, Any]]:
+    """Issue 3's propagation goals, checked at every case where both sides were timed."""
+    goals = []
+
+    def add(goal: str, case: dict[str, Any], mode: str, value: float | None, limit: float,
+            better: str) -> None:
+        met = None if value is None else (value <= limit if better == "le" else value >= limit)
+        goals.append({"goal": goal, "case": case["short"], "mode": mode, "value": value,
+                      "limit": limit, "met": met})
+
+    for case in cases:
+        for mode in modes:
+            auto = _median(case, "graphkan auto", mode)
+            if case["kind"] == "skeleton":
+                ref = _median(case, "dense P (precomputed)", mode)
+                add("auto <= 1.1x dense precomputed P", case, mode,
+                    auto / ref if auto and ref else None, 1.1, "le")
+                pyg = _median(case, "PyG gather/scatter", mode)
+                add("auto >= 10x faster than PyG gather/scatter", case, mode,
+                    pyg / auto if auto and pyg else None, 10.0, "ge")
+            else:
+                ref = _median(case, "torch.sparse CSR x2", mode)
+                add("auto <= 1.2x two torch.sparse CSR products", case, mode,
+                    auto / ref if auto and ref else None, 1.2, "le")
+            paths = [t for t in (_median(case, "graphkan dense", mode),
+                                 _median(case, "graphkan sparse", mode)) if t]
+            add("auto <= 1.1x the better graphkan path", case, mode,
+                auto / min(paths) if auto and paths else None, 1.1, "le")
+    return goals
+
+
+# ----------------------------------------------------------------------------- output
+def render_markdown(payload: dict[str, Any]) -> str:
+    """Tables of medians and ratios (per mode), details per case, and the goals."""
+    cases, modes = payload["cases"], payload["config"]["modes"]
+    methods = payload["config"]["methods"]
+    out = [f"# Propagation benchmark ({'quick' if payload['config']['quick'] else 'full'})",
+           "", H.env_markdown(payload["env"]), "",
+           "Ratios are to the reference of the same run and size: dense precomputed P for "
+           "skeleton batches, two torch.sparse CSR products for large graphs. "
+           "Cells: median ms (ratio). '—': skipped (see details).", ""]
+    for mode in modes:
+        out += [f"## {MODES[mode]}", ""]
+        rows = []
+        for name in methods:
+            row = [name]
+            for case in cases:
+                entry = case["methods"].get(name, {})
+                st = entry.get("stats", {}).get(mode)
+                ratio = entry.get("ratio", {}).get(mode)
+                row.append(f"{H.fmt_ms(st.median)} ({H.fmt_ratio(ratio)})" if st else "—")
+            rows.append(row)
+        out += [H.markdown_table(["method"] + [c["short"] for c in cases], rows), ""]
+    out += ["## Goals of issue 3", ""]
+    rows = [[g["goal"], g["case"], MODES[g["mode"]],
+             "—" if g["value"] is None else f"{g['value']:.2f}",
+             {True: "met", False: "**not met**", None: "not measured"}[g["met"]]]
+            for g in payload["goals"]]
+    out += [H.markdown_table(["goal", "size", "mode", "value", "status"], rows), ""]
+    out += ["## Details", ""]
+    for case in cases:
+        out += [f"### {case['name']}", ""]
+        rows = []
+        for name in methods:
+            entry = case["methods"].get(name)
+            if entry is None:
+                continue
+            row = [name]
+            for mode in modes:
+                st = entry["stats"].get(mode)
+                if st is None:
+                    row += [entry["skipped"].get(mode, "—"), "", ""]
+                else:
+                    row += [H.fmt_ms(st.median), H.fmt_ms(st.iqr),
+                            H.fmt_ratio(entry["ratio"].get(mode))]
+            errs = [f"{entry['rel_err'][m]:.1e}" for m in modes if m in entry["rel_err"]]
+            row.append(" / ".join(errs) or "—")
+            rows.append(row)
+        headers = ["method"]
+        for mode in modes:
+            headers += [f"{MODES[mode]} ms", "IQR ms", "ratio"]
+        headers.append("rel. err vs float64")
+        out += [H.markdown_table(headers, rows), ""]
+    return "\n".join(out)
+
+
+def plot(payload: dict[str, Any], path: Path) -> None:
+    """Time vs total nodes, log-log, one line per method; skeleton and graphs apart."""
+    panels = []
+    for kind, title in (("skeleton", "skeleton batches (J=16, F=240)"),
+                        ("random", "random graphs (F=64)")):
+        cases = [c for c in payload["cases"] if c["kind"] == kind]
+        if not cases:
+            continue
+        for mode in payload["config"]["modes"]:
+            series: dict[str, list[tuple[float, float]]] = {}
+            for name in payload["config"]["methods"]:
+                pts = []
+                for c in cases:
+                    st = c["methods"].get(name, {}).get("stats", {}).get(mode)
+                    if st is not None:
+                        pts.append((float(c["total_nodes"]), st.median * 1e3))
+                if pts:
+                    series[name] = pts
+            panels.append((f"{title}, {MODES[mode]}", series))
+    if panels:
+        H.plot_loglog(path, panels, "nodes in the batch / graph", "median time (ms)",
+                      "P @ x, P = (1-s)Â + sÂ²  (" + payload["env"]["cpu"] + f", "
+                      f"{payload['env']['torch_threads']} thread(s))")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (every option documented for --help)."""
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0] + " See the module docstring for the methods.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--quick", action="store_true",
+                   help="small sizes (B=64, B=1024, 10k/100k), no torch.compile, few "
+                        "repetitions: finishes in under a minute; writes *_quick.* files")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    p.add_argument("--sizes", nargs="+", metavar="SPEC",
+                   help="sizes as 'skeleton:B' or 'random:N:E' (E directed edges, both "
+                        "directions); default: B=64,1024,16384 and 100k/1M, 1M/10M")
+    p.add_argument("--features", type=int, default=None,
+                   help="feature width F for --sizes (default 240 skeleton, 64 random)")
+    p.add_argument("--methods", nargs="+", choices=ALL_METHODS, metavar="NAME",
+                   help=f"subset of methods (default: all): {ALL_METHODS}")
+    p.add_argument("--modes", nargs="+", choices=list(MODES), default=list(MODES),
+                   help="fwd = forward under no_grad; fwdbwd = forward + backward")
+    p.add_argument("--no-compile", action="store_true",
+                   help="skip the torch.compile'd method (implied by --quick)")
+    p.add_argument("--compile", action="store_true",
+                   help="keep the torch.compile'd method even with --quick")
+    p.add_argument("--reps", type=int, default=None,
+                   help="interleaved samples per method (default 15, quick 5)")
+    p.add_argument("--warmup", type=int, default=None,
+                   help="untimed calls per method first (default 2, quick 1)")
+    p.add_argument("--min-sample-ms", type=float, default=None,
+                   help="each sample repeats its method until it lasts this long "
+                        "(default 20, quick 5)")
+    p.add_argument("--max-seconds-per-case", type=float, default=None,
+                   help="lower the repetitions so each (size, mode) is timed in about this "
+                        "long (default 25, quick 3)")
+    p.add_argument("--memory-budget-gib", type=float, default=8.0,
+                   help="skip methods whose estimated memory exceeds this")
+    p.add_argument("--s", type=float, default=0.2, help="two-hop weight s of P")
+    p.add_argument("--seed", type=int, default=0, help="seed of the graphs and inputs")
+    p.add_argument("--out-dir", type=Path, default=H.RESULTS_DIR,
+                   help="where propagation[_quick].{json,md,png} go")
+    p.add_argument("--no-plot", action="store_true", help="do not write the PNG")
+    return p
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the benchmark; returns the payload also written to JSON."""
+    args = build_parser().parse_args(argv)
+    argv = sys.argv if argv is None else ["benchmarks/propagation.py", *argv]
+    q = args.quick
+    args.reps = args.reps or (5 if q else 15)
+    args.warmup = args.warmup if args.warmup is not None else (1 if q else 2)
+    args.min_sample_ms = args.min_sample_ms or (5.0 if q else 20.0)
+    args.max_seconds_per_case = args.max_seconds_per_case or (3.0 if q else 25.0)
+    threads = H.set_threads(args.threads)
+    cases = ([parse_size(s, args.features) for s in args.sizes] if args.sizes
+             else default_cases(q))
+    methods = list(args.methods or ALL_METHODS)
+    if (args.no_compile or q) and not args.compile:
+        methods = [m for m in methods if "compiled" not in m]
+    # Every size is a fixed-shape workload: compile it statically, never fall back.
+    torch._dynamo.config.automatic_dynamic_shapes = False
+    torch._dynamo.config.recompile_limit = 64
+    env = H.env_info(threads, ["torch-geometric", "numpy", "scipy", "torch-scatter",
+                               "torch-sparse", "pyg-lib", "graphkan"], argv)
+    log = H.log_to_stderr
+    log(f"propagation benchmark: {len(cases)} sizes, {len(methods)} methods, "
+        f"{threads} thread(s), {env['cpu']}")
+    start = time.perf_counter()
+    results = [run_case(c, methods, args, log) for c in cases]
+    payload = {
+        "env": env,
+        "config": {"quick": q, "threads": threads, "reps": args.reps, "warmup": args.warmup,
+                   "min_sample_ms": args.min_sample_ms, "s": args.s, "seed": args.seed,
+                   "memory_budget_gib": args.memory_budget_gib, "modes": args.modes,
+                   "methods": methods, "rel_tol": REL_TOL},
+        "cases": results,
+        "goals": evaluate_goals(results, args.modes),
+        "elapsed_s": time.perf_counter() - start,
+    }
+    stem = "propagation_quick" if q else "propagation"
+    H.write_json(args.out_dir / f"{stem}.json", payload)
+    H.write_text(args.out_dir / f"{stem}.md", render_markdown(payload))
+    if not args.no_plot:
+        plot(payload, args.out_dir / f"{stem}.png")
+    log(f"done in {payload['elapsed_s']:.0f} s; wrote {args.out_dir / stem}.*")
+    return payload
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,132 @@
+"""Smoke tests of benchmarks/: tiny configurations, checked for correctness only.
+
+No timing assertions: the benchmarks measure speed, the tests check that every path
+computes the right thing and that the reports are written and consistent.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+propagation = importlib.import_module("benchmarks.propagation")
+kan_bench = importlib.import_module("benchmarks.kan")
+harness = importlib.import_module("benchmarks._harness")
+
+FAST = ["--reps", "2", "--warmup", "1", "--min-sample-ms", "0.1", "--no-compile"]
+
+
+def test_harness_statistics_and_interleaving() -> None:
+    stats = harness.summarize([4.0, 1.0, 3.0, 2.0, 5.0], number=1)
+    assert stats.median == 3.0
+    assert (stats.q1, stats.q3, stats.iqr) == (2.0, 4.0, 2.0)
+    calls: list[str] = []
+    out = harness.interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")},
+                              reps=4, warmup=1, min_sample_s=0.0)
+    assert set(out) == {"a", "b"} and all(s.n == 4 for s in out.values())
+    # Round robin with rotation: each round runs both, the first method alternates.
+    timed = calls[2:]  # one warm-up call each (it also calibrates), then 4 rounds x 2
+    assert len(timed) == 8 and timed.count("a") == timed.count("b") == 4
+    assert timed[0] != timed[2]
+
+
+def test_peak_memory_counts_a_known_allocation() -> None:
+    import torch
+
+    def step() -> None:
+        big = torch.empty(1024, 1024)  # 4 MiB, freed at the end of the step
+        big.fill_(1.0)
+
+    peak = harness.peak_memory_bytes(step)
+    assert 4 * 2**20 <= peak < 5 * 2**20
+
+
+def test_propagation_tiny_all_paths_agree(tmp_path: Path) -> None:
+    payload = propagation.main([
+        "--sizes", "skeleton:3", "random:300:2000", *FAST, "--out-dir", str(tmp_path)])
+    names = {"propagation.json", "propagation.md", "propagation.png"}
+    assert names <= {p.name for p in tmp_path.iterdir()}
+    data = json.loads((tmp_path / "propagation.json").read_text())
+    assert len(data["cases"]) == 2 and data["env"]["torch_threads"] == 1
+    for case in payload["cases"]:
+        for name, entry in case["methods"].items():
+            if name.startswith("graphkan") and "not importable" in str(entry["skipped"]):
+                continue
+            # Tiny graphs fit any budget: every method must run and agree with float64.
+            assert entry["skipped"] == {}, (case["name"], name, entry["skipped"])
+            for mode in ("fwd", "fwdbwd"):
+                assert entry["rel_err"][mode] <= propagation.REL_TOL, (case["name"], name)
+                assert entry["stats"][mode].median > 0
+        ref = case["methods"][case["reference"]]
+        assert ref["ratio"] == {"fwd": 1.0, "fwdbwd": 1.0}
+    assert "## Goals of issue 3" in (tmp_path / "propagation.md").read_text()
+
+
+def test_propagation_budget_skips_dense(tmp_path: Path) -> None:
+    payload = propagation.main([
+        "--sizes", "random:2000:8000", "--methods", "dense P (precomputed)",
+        "torch.sparse CSR x2", *FAST, "--memory-budget-gib", "0.01", "--out-dir",
+        str(tmp_path), "--no-plot", "--modes", "fwd"])
+    methods = payload["cases"][0]["methods"]
+    assert "budget" in methods["dense P (precomputed)"]["skipped"]["fwd"]
+    assert methods["torch.sparse CSR x2"]["stats"]["fwd"].median > 0
+
+
+def test_propagation_graph_is_symmetric_without_loops() -> None:
+    case = propagation.parse_size("random:500:4000", None)
+    propagation.build_graph(case, seed=3)
+    ei = case.edge_index
+    assert (ei[0] != ei[1]).all()
+    pairs = set(map(tuple, ei.t().tolist()))
+    assert len(pairs) == ei.shape[1] and all((b, a) in pairs for a, b in pairs)
+    with pytest.raises(Exception, match="skeleton:B"):
+        propagation.parse_size("skeleton", None)
+
+
+def test_naive_reference_matches_scipy() -> None:
+    import torch
+
+    impl = kan_bench.make_impl("naive efficient-kan style", 64, 5, 7, budget=2**30)
+    errors = kan_bench.check_exactness(impl, "naive efficient-kan style", 64, seed=1,
+                                       budget=2**30)
+    assert errors["y_fp32"] <= 1e-5 and errors["grad_x_fp32"] <= 1e-5
+    assert errors["y_fp64"] <= 1e-12 and errors["grad_x_fp64"] <= 1e-12
+    # Partition of unity inside the grid range: the reference basis sums to one.
+    basis = impl.module.basis(torch.linspace(-0.99, 0.99, 11).unsqueeze(1).expand(-1, 5))
+    assert torch.allclose(basis.sum(-1), torch.ones(11, 5), atol=1e-6)
+
+
+def test_kan_tiny_runs_and_reports(tmp_path: Path) -> None:
+    methods = ["floor Linear(9·in, out)", "Linear(in, out)", "graphkan KANLinear",
+               "naive efficient-kan style"]
+    payload = kan_bench.main(["--shapes", "32x4x8", "--exact-shape", "32x4x8", *FAST,
+                              "--methods", *methods, "--out-dir", str(tmp_path)])
+    assert {"kan.json", "kan.md", "kan.png"} <= {p.name for p in tmp_path.iterdir()}
+    shape = payload["shapes"][0]
+    assert shape["methods"][methods[0]]["ratio"] == 1.0
+    for name in methods:
+        entry = shape["methods"][name]
+        if name.startswith("graphkan") and entry["skipped"]:
+            assert "not importable" in entry["skipped"]
+            continue
+        assert entry["skipped"] is None, (name, entry["skipped"])
+        assert entry["stats"].median > 0 and entry["peak_bytes"] > 0
+        if name in ("graphkan KANLinear", "naive efficient-kan style"):
+            ex = entry["exactness"]
+            assert ex["y_fp32"] <= 1e-5 and ex["grad_x_fp32"] <= 1e-5, (name, ex)
+            assert ex["y_fp64"] <= 1e-12 and ex["grad_x_fp64"] <= 1e-12, (name, ex)
+    assert any(g["goal"].startswith("exact") for g in payload["goals"])
+
+
+def test_kan_shape_parser() -> None:
+    assert kan_bench.parse_shape("16384x240x240") == (16384, 240, 240)
+    with pytest.raises(Exception, match="1024x240x240"):
+        kan_bench.parse_shape("16x0x3")
