@@ -122,13 +122,21 @@ def camera_to_world(x: ArrayLike, r_quat: ArrayLike, t: ArrayLike) -> ArrayLike:
     return qrot(r_quat, x) + t
 
 
+def _sum_last(x: ArrayLike) -> ArrayLike:
+    if isinstance(x, torch.Tensor):
+        return x.sum(-1, keepdim=True)
+    return x.sum(-1, keepdims=True)
+
+
 def project_to_2d(x_cam: ArrayLike, intrinsics: ArrayLike | SequenceABC[float]) -> ArrayLike:
-    """Project camera-space points with a pinhole (optionally Brown-Conrady) model.
+    """Project camera-space points with a pinhole model, optionally with lens distortion.
 
     Args:
         x_cam: ``(..., 3)`` points in camera coordinates, ``z > 0`` in front.
         intrinsics: ``(fx, fy, cx, cy)`` or ``(fx, fy, cx, cy, k1, k2, k3, p1, p2)``
-            (radial ``k``, tangential ``p``), in the unit wanted for the output
+            (radial ``k``, tangential ``p``, in the form of the Human3.6M calibration:
+            ``x_d = x (1 + k1 r^2 + k2 r^4 + k3 r^6 + p . x) + p r^2`` on ``x = X/Z``),
+            in the unit wanted for the output
             (pixels, or screen-normalised if focal and centre were normalised).
 
     Returns:
@@ -143,20 +151,11 @@ def project_to_2d(x_cam: ArrayLike, intrinsics: ArrayLike | SequenceABC[float]) 
     z = z.clamp(min=1e-6) if isinstance(z, torch.Tensor) else np.clip(z, 1e-6, None)
     xy = x_cam[..., :2] / z
     if k.shape[-1] == 9:
-        r2 = (
-            (xy**2).sum(-1, keepdims=True)
-            if isinstance(xy, np.ndarray)
-            else ((xy**2).sum(-1, keepdim=True))
-        )
+        # The Human3.6M calibration's model: x_d = x (1 + k1 r^2 + k2 r^4 + k3 r^6 + p.x) + p r^2.
+        r2 = _sum_last(xy**2)
         radial = 1 + k[..., 4:5] * r2 + k[..., 5:6] * r2**2 + k[..., 6:7] * r2**3
         p = k[..., 7:9]
-        tan = (
-            (xy * p).sum(-1, keepdims=True)
-            if isinstance(xy, np.ndarray)
-            else ((xy * p).sum(-1, keepdim=True))
-        )
-        p_rev = p[..., [1, 0]] if isinstance(p, np.ndarray) else p.flip(-1)
-        xy = xy * (radial + 2 * tan) + p_rev * r2
+        xy = xy * (radial + _sum_last(xy * p)) + p * r2
     return k[..., :2] * xy + k[..., 2:4]
 
 

@@ -213,3 +213,34 @@ def test_estimate_camera_recovers_a_known_camera() -> None:
     )
     np.testing.assert_allclose(cam["intrinsics"], INTR[0], rtol=1e-6)
     assert float(cam["rms_px"]) < 1e-6
+
+
+def test_estimate_camera_with_lens_distortion() -> None:
+    rng = np.random.default_rng(2)
+    pts = rng.normal(size=(3000, 3)) * [500, 500, 400] + [0, 0, 900]
+    eye = np.array([-3200.0, 3400.0, 1700.0])
+    quat = look_at_quaternion(eye, [0, 0, 900.0], [0, 0, 1.0])
+    # Distortion of the order of Human3.6M's calibration.
+    intr = np.array(INTR[1] + [-0.2, 0.24, -0.003, -0.0009, -0.0018])
+    cam_true = world_to_camera(pts, quat, eye)
+    px = project_to_2d(cam_true, intr)
+    linear = estimate_camera(pts, px, distortion=False)
+    full = estimate_camera(pts, px)
+    err_linear = np.abs(pts @ linear["R"].T + linear["t"] - cam_true).max()
+    err_full = np.abs(pts @ full["R"].T + full["t"] - cam_true).max()
+    assert err_full < 0.5 < err_linear  # mm: the distortion fit recovers the camera
+    np.testing.assert_allclose(full["distortion"][:2], intr[4:6], atol=0.01)
+    assert float(full["rms_px"]) < 0.01
+
+
+def test_cpn_without_gt_file_fits_cameras_on_detections(
+    h36m17: tuple[Path, dict], tmp_path: Path
+) -> None:
+    root, truth = h36m17
+    for name in ("data_3d_h36m.npz", "data_2d_h36m_cpn_ft_h36m_dbb.npz"):
+        (tmp_path / name).write_bytes((root / name).read_bytes())
+    with pytest.warns(UserWarning, match="without lens distortion"):
+        seqs = load_sequences("h36m-cpn", "test", num_joints=17, root=str(tmp_path))
+    seq = seqs[0]
+    subject, take, cam = seq.name.split("/")
+    np.testing.assert_allclose(seq.poses_3d, truth[(subject, take, int(cam[3:]))], atol=0.5)

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from examples.pose3d.camera import normalize_screen_coordinates, qinverse
+from examples.pose3d.camera import normalize_screen_coordinates, project_to_2d, qinverse
 from examples.pose3d.datasets.safe_npz import load_npz
 from examples.pose3d.skeleton import get_skeleton, reduce_to
 
@@ -97,18 +97,27 @@ def _rq(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def estimate_camera(
-    points_3d: np.ndarray, points_2d: np.ndarray, refine: bool = True
+    points_3d: np.ndarray, points_2d: np.ndarray, refine: bool = True, distortion: bool = True
 ) -> dict[str, np.ndarray]:
-    """Fit a pinhole camera to 3D-2D correspondences (normalised direct linear transform).
+    """Fit a camera to 3D-2D correspondences.
+
+    A normalised direct linear transform gives the projection matrix, split into
+    intrinsics and pose by an RQ decomposition; then (``distortion=True``, needs scipy)
+    a robust least-squares fit refines pose, intrinsics and the radial/tangential
+    distortion of :func:`~examples.pose3d.camera.project_to_2d`, the model of the
+    Human3.6M calibration that produced the field's 2D files.
 
     Args:
         points_3d: ``(N, 3)`` world points (any unit).
         points_2d: ``(N, 2)`` their pixel positions, ``N >= 6``.
-        refine: Refit once without points whose error exceeds 3x the median.
+        refine: Refit the linear solution once without points whose error exceeds 3x
+            the median.
+        distortion: Refine with lens distortion (non-linear; scipy).
 
     Returns:
         ``{"R": (3, 3) world->camera rotation, "t": (3,) translation (unit of points_3d),
-        "intrinsics": (4,) fx, fy, cx, cy, "rms_px": () reprojection error}``.
+        "intrinsics": (4,) fx, fy, cx, cy, "distortion": (5,) k1 k2 k3 p1 p2,
+        "rms_px": () reprojection error}``.
     """
     x3 = np.asarray(points_3d, dtype=np.float64)
     x2 = np.asarray(points_2d, dtype=np.float64)
@@ -142,17 +151,45 @@ def estimate_camera(
     k, rot = _rq(p[:, :3])
     t = np.linalg.solve(k, p[:, 3])
     k = k / k[2, 2]
-    cam = x3 @ rot.T + t
-    if np.median(cam[:, 2]) < 0:
+    if np.median((x3 @ rot.T + t)[:, 2]) < 0:
         raise ValueError("camera fit put the subject behind the camera: 2D and 3D do not match")
-    proj = cam[:, :2] / cam[:, 2:] * np.diag(k)[:2] + k[:2, 2]
+    intr = np.r_[k[0, 0], k[1, 1], k[0, 2], k[1, 2], np.zeros(5)]
+    if distortion:
+        rot, t, intr = _refine(x3, x2, rot, t, intr)
+    proj = project_to_2d(x3 @ rot.T + t, intr)
     rms = np.sqrt(((proj - x2) ** 2).sum(-1).mean())
-    return {
-        "R": rot,
-        "t": t,
-        "intrinsics": np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]]),
-        "rms_px": np.array(rms),
-    }
+    return {"R": rot, "t": t, "intrinsics": intr[:4], "distortion": intr[4:],
+            "rms_px": np.array(rms)}  # fmt: skip
+
+
+def _refine(
+    x3: np.ndarray, x2: np.ndarray, rot: np.ndarray, t: np.ndarray, intr: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares refinement of pose, intrinsics and lens distortion.
+
+    Meant for exact projections: on detections (noise, outliers) the distortion terms
+    overfit, so :func:`_load` fits cameras on the ground-truth 2D file.
+    """
+    try:
+        from scipy.optimize import least_squares
+        from scipy.spatial.transform import Rotation
+    except ImportError:  # scipy is optional: keep the linear, distortion-free fit
+        warnings.warn("scipy not installed: camera fit ignores lens distortion", stacklevel=3)
+        return rot, t, intr
+    scale = np.r_[np.ones(3), np.full(3, 1000.0), np.full(4, 1000.0), np.full(5, 0.1)]
+
+    def unpack(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        z = z * scale
+        return Rotation.from_rotvec(z[:3]).as_matrix(), z[3:6], z[6:]
+
+    def residual(z: np.ndarray) -> np.ndarray:
+        r, tt, kk = unpack(z)
+        return (project_to_2d(x3 @ r.T + tt, kk) - x2).ravel()
+
+    z0 = np.r_[Rotation.from_matrix(rot).as_rotvec(), t, intr] / scale
+    # Levenberg-Marquardt: exact projections (ground-truth 2D) converge in a few steps.
+    fit = least_squares(residual, z0, method="lm")
+    return unpack(fit.x)
 
 
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -276,6 +313,21 @@ def _load(
             f"{path_2d} has 16 joints (the variant without Neck/Nose); use num_joints=16"
         )
     camera_table = _read_camera_file(Path(cameras)) if cameras else None
+    # Cameras are fitted on exact projections: the ground-truth 2D file when it is there
+    # (also for CPN inputs), else the detections themselves without lens distortion.
+    fit_path = root_dir / FILE_2D["gt"]
+    fit_views: dict | None = None
+    if camera_table is None and kind == "cpn":
+        if fit_path.is_file():
+            fit_views = load_npz(fit_path, ["positions_2d"])["positions_2d"]
+            fit_joints = _check_layout(fit_views, None, fit_path)
+        else:
+            warnings.warn(
+                f"{fit_path.name} not found: fitting cameras on CPN detections without lens "
+                "distortion (targets less exact); pass cameras= for exact ones",
+                stacklevel=3,
+            )
+            fit_path = path_2d
 
     sequences = []
     for subject in chosen:
@@ -315,8 +367,27 @@ def _load(
                 kp = kp[: world[take].shape[0]]
                 _check_finite(kp, f"{subject}/{take}/cam{c}", "keypoints_2d")
                 views[take].append(kp if file_joints == num_joints else reduce_to(kp, num_joints))
+        fit_source = views
+        if fit_views is not None:
+            missing = [t for t in takes if t not in fit_views.get(subject, {})]
+            if missing:
+                raise ValueError(f"{fit_path.name} lacks {subject} takes {missing}")
+            fit_source = {
+                t: [_fit_view(v, world[t], fit_joints, num_joints) for v in fit_views[subject][t]]
+                for t in takes
+            }
         for c in range(4):
-            cam = _camera(camera_table, subject, c, world, views, file_joints, num_joints)
+            if camera_table is not None:
+                cam = _table_camera(camera_table, subject, c)
+            else:
+                key = (str(fit_path), fit_path.stat().st_mtime_ns, subject, c, num_joints,
+                       tuple(takes))  # fmt: skip
+                if key not in _CAMERA_CACHE:
+                    exact = fit_path.name == FILE_2D["gt"]
+                    _CAMERA_CACHE[key] = _fit_camera(
+                        subject, c, world, fit_source, num_joints, distortion=exact
+                    )
+                cam = _CAMERA_CACHE[key]
             w, h = cam.get("image_size", RESOLUTIONS[c])
             for take in takes:
                 xyz = world[take] @ cam["R"].T + cam["t"]
@@ -349,28 +420,40 @@ def _load(
     return sequences
 
 
-def _camera(
-    table: dict | None,
+def _fit_view(kp: object, world: np.ndarray, file_joints: int, num_joints: int) -> np.ndarray:
+    kp = np.asarray(kp, dtype=np.float64)[: world.shape[0]]
+    return kp if file_joints == num_joints else reduce_to(kp, num_joints)
+
+
+def _table_camera(table: dict, subject: str, c: int) -> dict[str, object]:
+    if subject not in table:
+        raise ValueError(f"camera file has no entry for {subject}; it has {sorted(table)}")
+    cam = dict(table[subject][c])
+    cam.setdefault("intrinsics", np.full(4, np.nan))
+    return cam
+
+
+#: Fitted cameras, keyed by fitting file (path, mtime), subject, camera, joints, takes:
+#: loading train, val and test in one process fits each camera once.
+_CAMERA_CACHE: dict[tuple, dict[str, np.ndarray]] = {}
+
+
+def _fit_camera(
     subject: str,
     c: int,
     world: dict[str, np.ndarray],
     views: dict[str, list[np.ndarray]],
-    file_joints: int,
     num_joints: int,
-) -> dict[str, object]:
-    if table is not None:
-        if subject not in table:
-            raise ValueError(f"camera file has no entry for {subject}; it has {sorted(table)}")
-        cam = dict(table[subject][c])
-        cam.setdefault("intrinsics", np.full(4, np.nan))
-        return cam
-    # Fit on every take of the subject; a few thousand evenly spaced frames suffice.
+    distortion: bool,
+) -> dict[str, np.ndarray]:
+    # Fit on every take of the subject; ~200 evenly spaced frames (3,400 points) pin the
+    # 15 camera parameters down, and keep the fit well under a second.
     x3 = np.concatenate([reduce_to(world[t], num_joints) for t in world])
     x2 = np.concatenate([views[t][c] for t in world])
     if x3.shape[0] == 0:
         raise ValueError(f"{subject}: no frames to estimate camera {c} from")
-    step = max(1, x3.shape[0] // 4000)
-    return estimate_camera(x3[::step].reshape(-1, 3), x2[::step].reshape(-1, 2))
+    idx = np.linspace(0, x3.shape[0] - 1, min(200, x3.shape[0])).round().astype(int)
+    return estimate_camera(x3[idx].reshape(-1, 3), x2[idx].reshape(-1, 2), distortion=distortion)
 
 
 def load_h36m_gt(split: str, num_joints: int = 16, root: str | None = None, **options) -> list:
