@@ -16,6 +16,7 @@ VENV="${VENV:-$ROOT/.venv}"
 EXTRAS="${EXTRAS:-dev,example}"
 CONSTRAINTS="$ROOT/constraints.txt"
 STAMP="$VENV/.graphkan-setup.stamp"
+start=$SECONDS
 
 if [[ ! -x "$VENV/bin/python" ]]; then
     echo "setup-venv: creating $VENV with $("$PYTHON" --version 2>&1)"
@@ -54,4 +55,5 @@ echo "setup-venv: installing graphkan (editable) with extras [$EXTRAS]"
 pip_install -e ".[${EXTRAS}]"
 
 echo "$want" > "$STAMP"
-echo "setup-venv: done ($("$PY" -c 'import torch, torch_geometric as g; print("torch", torch.__version__, "/ torch-geometric", g.__version__)' 2>/dev/null))"
+versions="$("$PY" -c 'import torch, torch_geometric as g; print("torch", torch.__version__, "/ torch-geometric", g.__version__)' 2>/dev/null)"
+echo "setup-venv: done in $((SECONDS - start))s ($versions)"
