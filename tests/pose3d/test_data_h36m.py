@@ -244,3 +244,22 @@ def test_cpn_without_gt_file_fits_cameras_on_detections(
     seq = seqs[0]
     subject, take, cam = seq.name.split("/")
     np.testing.assert_allclose(seq.poses_3d, truth[(subject, take, int(cam[3:]))], atol=0.5)
+
+
+def test_wrong_joint_counts_are_refused(tmp_path: Path) -> None:
+    root = tmp_path / "counts"
+    build_files(root, 17)
+    with np.load(root / "data_2d_h36m_gt.npz", allow_pickle=True) as f:  # our own test file
+        p2d, meta = f["positions_2d"].item(), f["metadata"].item()
+    with np.load(root / "data_3d_h36m.npz", allow_pickle=True) as f:
+        p3d = f["positions_3d"].item()
+    bad2d = {s: {t: [v[:, :15] for v in views] for t, views in takes.items()}
+             for s, takes in p2d.items()}  # fmt: skip
+    np.savez(root / "data_2d_h36m_gt.npz", positions_2d=bad2d, metadata=meta)
+    with pytest.raises(ValueError, match="expected 16 or 17 joints.*got 15"):
+        load_sequences("h36m", "test", num_joints=16, root=str(root))
+    np.savez(root / "data_2d_h36m_gt.npz", positions_2d=p2d, metadata=meta)
+    p3d["S9"]["Walking 1"] = p3d["S9"]["Walking 1"][:, :20]
+    np.savez(root / "data_3d_h36m.npz", positions_3d=p3d)
+    with pytest.raises(ValueError, match=r"S9/Walking 1: expected 3D poses \(T, 32 or 17, 3\)"):
+        load_sequences("h36m", "test", num_joints=16, root=str(root))

@@ -211,12 +211,19 @@ def main(argv: list[str] | None = None) -> int:
         "installed pybullet_data package",
     )
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output .npz")
-    args = parser.parse_args(argv)  # fmt: skip
+    args = parser.parse_args(argv)
     clips = convert_all(args.bvh_dir, args.pybullet)
     save_clips(clips, args.out)
+    # Sanity check in mm: thigh and shin lengths, and the ankle-to-crown chain (about the
+    # standing height less the ankle's height above the floor).
+    chain = [3, 2, 1, 0, 7, 8, 9, 10]
+    print(f"{'clip':26s} {'frames':>6s} {'thigh':>6s} {'shin':>6s} {'chain':>6s}  (mm)")
     for c in clips:
-        height = c.poses[..., 2].max(1) - c.poses[..., 2].min(1)
-        print(f"{c.name:26s} {c.poses.shape[0]:5d} frames  max extent z {height.max():6.0f} mm")
+        p = c.poses.astype(np.float64)
+        thigh = np.linalg.norm(p[:, 2] - p[:, 1], axis=-1).mean()
+        shin = np.linalg.norm(p[:, 3] - p[:, 2], axis=-1).mean()
+        height = np.linalg.norm(np.diff(p[:, chain], axis=1), axis=-1).sum(-1).mean()
+        print(f"{c.name:26s} {len(p):6d} {thigh:6.0f} {shin:6.0f} {height:6.0f}")
     print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.2f} MB)")
     return 0
 
