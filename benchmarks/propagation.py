@@ -556,6 +556,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the graphs and inputs")
     p.add_argument("--out-dir", type=Path, default=H.RESULTS_DIR,
                    help="where propagation[_quick].{json,md,png} go")
+    p.add_argument("--name", default=None,
+                   help="output file stem (default: the script name, + _quick with --quick)")
     p.add_argument("--no-plot", action="store_true", help="do not write the PNG")
     return p
 
@@ -595,7 +597,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "goals": evaluate_goals(results, args.modes),
         "elapsed_s": time.perf_counter() - start,
     }
-    stem = "propagation_quick" if q else "propagation"
+    stem = args.name or ("propagation_quick" if q else "propagation")
     H.write_json(args.out_dir / f"{stem}.json", payload)
     H.write_text(args.out_dir / f"{stem}.md", render_markdown(payload))
     if not args.no_plot:
