@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import torch
@@ -76,6 +77,10 @@ class SpectralModulation(MessagePassing):
     (PyG semantics; only for a graph that never changes). Under :func:`torch.compile`
     the operator is recomputed inside the compiled graph.
 
+    Non-finite features are not hidden: with the sparse methods a NaN or inf reaches the
+    nodes within two hops; the dense product spreads it over every node of its graph
+    (:math:`0 \cdot \text{NaN} = \text{NaN}`), but never into other samples of a batch.
+
     Args:
         s (float, optional): The modulation :math:`s \in [0, 1]` balancing one- and
             two-hop neighbours (default: ``0.2``).
@@ -146,7 +151,8 @@ class SpectralModulation(MessagePassing):
             col, row = coo.indices()
             return _Graph(row, col, coo.values().to(x.dtype), num_nodes)
 
-        edge_index = edge_index.as_subclass(Tensor)  # EdgeIndex -> plain indices
+        if type(edge_index) is not Tensor:  # EdgeIndex -> plain indices
+            edge_index = edge_index.as_subclass(Tensor)
         if edge_index.dim() != 2 or edge_index.size(0) != 2:
             raise ValueError(
                 f"edge_index must have shape [2, num_edges], got {tuple(edge_index.shape)}"
@@ -280,11 +286,11 @@ class SpectralModulation(MessagePassing):
                     "'message_passing' for edge weights that require gradients"
                 )
             n = graph.num_nodes
-            op = (
-                torch.sparse_coo_tensor(torch.stack([graph.col, graph.row]), graph.weight, (n, n))
-                .coalesce()
-                .to_sparse_csr()
-            )
+            indices = torch.stack([graph.col, graph.row])
+            with warnings.catch_warnings():  # torch's "CSR support is in beta" notice
+                warnings.filterwarnings("ignore", message="Sparse CSR tensor support")
+                coo = torch.sparse_coo_tensor(indices, graph.weight, (n, n), check_invariants=False)
+                op = coo.coalesce().to_sparse_csr()
         else:
             op = graph
         result = (method, op)
