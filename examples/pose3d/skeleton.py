@@ -9,9 +9,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
-__all__ = ["Skeleton", "H36M_17", "H36M_16", "get_skeleton", "H36M_17_NAMES"]
+__all__ = [
+    "Skeleton", "H36M_17", "H36M_16", "H36M_16_FROM_17", "get_skeleton", "reduce_to",
+    "H36M_17_NAMES",
+]  # fmt: skip
+
+#: numpy arrays and torch tensors are both accepted where this is used.
+ArrayLike = np.ndarray | torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -80,7 +87,7 @@ class Skeleton:
             perm[left], perm[right] = right, left
         return perm
 
-    def bone_lengths(self, poses):  # noqa: ANN001, ANN201 - numpy or torch alike
+    def bone_lengths(self, poses: ArrayLike) -> ArrayLike:
         """Length of every bone.
 
         Args:
@@ -131,7 +138,7 @@ def get_skeleton(num_joints: int) -> Skeleton:
     raise ValueError(f"num_joints must be 16 or 17 (Human3.6M layouts); got {num_joints!r}")
 
 
-def reduce_to(poses, num_joints: int):  # noqa: ANN001, ANN201 - numpy or torch alike
+def reduce_to(poses: ArrayLike, num_joints: int) -> ArrayLike:
     """Select the ``num_joints`` layout from 17-joint poses (identity for 17).
 
     Args:

@@ -23,12 +23,16 @@ The 3D ground truth, if present, is made root-relative (joint 0 subtracted).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from examples.pose3d.camera import normalize_screen_coordinates
 from examples.pose3d.datasets.coco import coco_to_h36m
 from examples.pose3d.skeleton import reduce_to
+
+if TYPE_CHECKING:
+    from examples.pose3d.datasets import Sequence
 
 __all__ = ["load_custom", "read_custom_file", "write_custom_file"]
 
@@ -78,7 +82,7 @@ def _to_h36m(x: np.ndarray, order: str, num_joints: int, where: str, what: str) 
     )
 
 
-def read_custom_file(path: str | Path, num_joints: int = 16):  # noqa: ANN201 - Sequence
+def read_custom_file(path: str | Path, num_joints: int = 16) -> Sequence:
     """Read one custom-format file as a :class:`~examples.pose3d.datasets.Sequence`.
 
     Raises:
