@@ -115,3 +115,11 @@ def test_not_an_npz(tmp_path: Path) -> None:
     np.savez(tmp_path / "y.npz", a=np.zeros(2))
     with pytest.raises(KeyError, match="no array 'b'"):
         load_npz(tmp_path / "y.npz", ["b"])
+
+
+@pytest.mark.parametrize("protocol", [2, 3, 4, 5])
+def test_every_pickle_protocol_of_plain_data_loads(protocol: int) -> None:
+    data = {"S1": {"Walking": np.arange(12, dtype=np.float32).reshape(2, 2, 3)}, "n": [1, "x"]}
+    out = safe_loads(pickle.dumps(data, protocol=protocol))
+    np.testing.assert_array_equal(out["S1"]["Walking"], data["S1"]["Walking"])
+    assert out["n"] == [1, "x"]

@@ -33,6 +33,9 @@ _ALLOWED_GLOBALS = {
     for mod in ("numpy.core.multiarray", "numpy._core.multiarray")
     for name in ("_reconstruct", "scalar")
 } | {
+    # Protocol-5 pickles rebuild arrays from a raw buffer (dtype, shape, order only).
+    ("numpy.core.numeric", "_frombuffer"),
+    ("numpy._core.numeric", "_frombuffer"),
     ("numpy", "ndarray"),
     ("numpy", "dtype"),
     # Protocol-2 pickles (Python 2 era files) spell bytes as _codecs.encode(str, "latin1").
