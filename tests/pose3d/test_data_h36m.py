@@ -122,7 +122,7 @@ def test_camera_file_gives_the_same_targets(h36m17: tuple[Path, dict], tmp_path:
     }  # fmt: skip
     path = tmp_path / "cams.json"
     path.write_text(json.dumps(table))
-    seqs = load_sequences("h36m", "test", num_joints=17, root=str(root), cameras=str(path))
+    seqs = load_sequences("h36m", "test", num_joints=17, root=str(root), camera_file=str(path))
     for seq in seqs:
         subject, take, cam = seq.name.split("/")
         np.testing.assert_allclose(seq.poses_3d, truth[(subject, take, int(cam[3:]))], atol=1e-2)
@@ -178,6 +178,10 @@ def test_unknown_subject_and_action(h36m17: tuple[Path, dict]) -> None:
         load_sequences("h36m", "val", root=root, val_subjects=["S9"])
     only = load_sequences("h36m", "test", num_joints=17, root=root, actions=["Walking"])
     assert {s.action for s in only} == {"Walking"}
+    two = load_sequences("h36m", "test", num_joints=17, root=root, cameras=[1, 3])
+    assert {s.camera for s in two} == {1, 3}
+    with pytest.raises(ValueError, match="camera indices"):
+        load_sequences("h36m", "test", root=root, cameras=[4])
 
 
 def test_missing_files_say_how_to_get_them(tmp_path: Path) -> None:
@@ -197,7 +201,7 @@ def test_wrong_layout_and_non_finite_keypoints(tmp_path: Path) -> None:
     p2d["S9"]["Walking 1"][2][7, 3] = np.nan
     np.savez(root / "data_2d_h36m_gt.npz", positions_2d=p2d, metadata=meta)
     with pytest.raises(ValueError, match=r"S9/Walking 1/cam2: non-finite keypoints_2d at frame 7"):
-        load_sequences("h36m", "test", num_joints=17, root=str(root), cameras=None,
+        load_sequences("h36m", "test", num_joints=17, root=str(root), cameras=[2],
                        subjects=["S9"], actions=["Walking"])  # fmt: skip
 
 

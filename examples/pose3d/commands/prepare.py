@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--cameras",
         default=None,
         metavar="LIST",
-        help="embedded: comma-separated virtual camera indices; all four (0,1,2,3) if not given",
+        help="embedded, h36m: comma-separated camera indices; all four (0,1,2,3) if not given",
     )
     parser.add_argument(
         "--camera-file",
@@ -99,13 +99,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _options(args: argparse.Namespace) -> dict[str, object]:
+    cams = [int(c) for c in args.cameras.split(",")] if args.cameras else None
     if args.dataset == "embedded":
-        opts: dict[str, object] = {"noise": args.noise, "noise_seed": args.noise_seed}
-        if args.cameras:
-            opts["cameras"] = [int(c) for c in args.cameras.split(",")]
-        return opts
+        return {"noise": args.noise, "noise_seed": args.noise_seed, "cameras": cams}
     if args.dataset.startswith("h36m"):
-        opts = {"val_fraction": args.val_fraction, "cameras": args.camera_file}
+        opts: dict[str, object] = {
+            "val_fraction": args.val_fraction,
+            "camera_file": args.camera_file,
+            "cameras": cams,
+        }
         if args.val_subjects:
             opts["val_subjects"] = args.val_subjects.split(",")
         return opts

@@ -219,6 +219,8 @@ def load_embedded(
         raise ValueError(f"unknown split {split!r}; expected one of {tuple(SPLIT)}")
     if noise not in ("none", "detector"):
         raise ValueError(f"noise must be 'none' or 'detector'; got {noise!r}")
+    if noise_scale < 0:
+        raise ValueError(f"noise_scale must be >= 0; got {noise_scale}")
     cam_ids = list(range(len(CAMERAS))) if cameras is None else [int(c) for c in cameras]
     for c in cam_ids:
         if not 0 <= c < len(CAMERAS):

@@ -14,7 +14,7 @@ out of the training subjects (the last ``val_fraction`` of every take by default
 whole subjects with ``val_subjects``), so checkpoints are never chosen on S9/S11.
 
 Cameras: the world->camera rotation of each (subject, camera) comes from a camera file
-the user supplies (``cameras=path.json``), or else is *estimated* from the files
+the user supplies (``camera_file=path.json``), or else is *estimated* from the files
 themselves: the 2D file's keypoints are projections of the 3D file's joints, so a
 direct linear transform over all of a subject's frames recovers each camera's
 projection matrix (intrinsics, rotation, translation). See ``docs/pose3d_data.md``.
@@ -280,7 +280,8 @@ def _load(
     root: str | None = None,
     subjects: list[str] | None = None,
     actions: list[str] | None = None,
-    cameras: str | None = None,
+    camera_file: str | None = None,
+    cameras: list[int] | tuple[int, ...] | None = None,
     val_fraction: float = 0.1,
     val_subjects: list[str] | None = None,
     keep_corrupted: bool = False,
@@ -312,7 +313,10 @@ def _load(
         raise ValueError(
             f"{path_2d} has 16 joints (the variant without Neck/Nose); use num_joints=16"
         )
-    camera_table = _read_camera_file(Path(cameras)) if cameras else None
+    camera_table = _read_camera_file(Path(camera_file)) if camera_file else None
+    cam_ids = [0, 1, 2, 3] if cameras is None else [int(c) for c in cameras]
+    if any(not 0 <= c < 4 for c in cam_ids):
+        raise ValueError(f"Human3.6M camera indices must be in 0..3; got {list(cameras)}")
     # Cameras are fitted on exact projections: the ground-truth 2D file when it is there
     # (also for CPN inputs), else the detections themselves without lens distortion.
     fit_path = root_dir / FILE_2D["gt"]
@@ -324,7 +328,7 @@ def _load(
         else:
             warnings.warn(
                 f"{fit_path.name} not found: fitting cameras on CPN detections without lens "
-                "distortion (targets less exact); pass cameras= for exact ones",
+                "distortion (targets less exact); pass camera_file= for exact ones",
                 stacklevel=3,
             )
             fit_path = path_2d
@@ -376,7 +380,7 @@ def _load(
                 t: [_fit_view(v, world[t], fit_joints, num_joints) for v in fit_views[subject][t]]
                 for t in takes
             }
-        for c in range(4):
+        for c in cam_ids:
             if camera_table is not None:
                 cam = _table_camera(camera_table, subject, c)
             else:
@@ -463,10 +467,11 @@ def load_h36m_gt(split: str, num_joints: int = 16, root: str | None = None, **op
         split: ``"train"`` (S1 S5 S6 S7 S8 less validation), ``"val"``, ``"test"`` (S9 S11).
         num_joints: 16 or 17 (17 needs the 17-joint 2D file).
         root: Directory of the files (default ``$POSE3D_H36M_ROOT`` or ``data/h36m``).
-        **options: ``subjects``, ``actions`` (filters), ``cameras`` (camera JSON; default:
-            estimated from the files), ``val_fraction`` (tail of each training take held
-            out for validation, default 0.1), ``val_subjects`` (hold out whole training
-            subjects instead), ``keep_corrupted`` (keep S11 Directions).
+        **options: ``subjects``, ``actions``, ``cameras`` (camera indices; filters),
+            ``camera_file`` (camera JSON; default: estimated from the files),
+            ``val_fraction`` (tail of each training take held out for validation, default
+            0.1), ``val_subjects`` (hold out whole training subjects instead),
+            ``keep_corrupted`` (keep S11 Directions).
 
     Returns:
         One sequence per (subject, take, camera).
