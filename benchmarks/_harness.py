@@ -198,7 +198,7 @@ def interleaved(
         max_total_s: If given, ``reps`` is lowered (not below ``min_reps``) so the timed
             part is expected to take at most this long.
         min_reps: Lower bound on the number of samples.
-        slow_s: After two warm-up calls, a method slower than this is not warmed further.
+        slow_s: After one warm-up call, a method slower than this is not warmed further.
         log: Optional progress printer.
 
     Returns:
@@ -208,11 +208,11 @@ def interleaved(
     if not names:
         return {}
     # Warm-up, timed: the last warm-up call calibrates the sample length. A method whose
-    # (post-compilation) call is already slow skips the remaining warm-ups.
+    # call is already slow skips the remaining warm-ups (callers compile beforehand).
     warm: dict[str, list[float]] = {name: [] for name in names}
     for _ in range(max(warmup, 1)):
         for name in names:
-            if len(warm[name]) >= 2 and warm[name][-1] > slow_s:
+            if warm[name] and warm[name][-1] > slow_s:
                 continue
             warm[name].append(_time_once(methods[name], 1))
     single = {name: warm[name][-1] for name in names}

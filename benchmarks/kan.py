@@ -414,6 +414,11 @@ def run_shape(shape: tuple[int, int, int], methods: list[str], args: argparse.Na
             entry["skipped"] = f"error: {type(exc).__name__}: {exc}"
             log(f"   ERROR {name}: {type(exc).__name__}: {exc}")
             continue
+        if name not in COMPILED and entry["first_call_s"] > args.max_call_s:
+            entry["skipped"] = (f"too slow: one call took {entry['first_call_s']:.1f} s > "
+                                f"--max-call-s {args.max_call_s:g}")
+            log(f"   skip {name}: {entry['skipped']}")
+            continue
         ex = entry["exactness"]
         if ex:
             log(f"   {name}: rel. err y {ex['y_fp32']:.1e} (fp32) "
@@ -504,7 +509,12 @@ def render_markdown(payload: dict[str, Any]) -> str:
         for res in shapes:
             entry = res["methods"].get(name, {})
             st = entry.get("stats")
-            row.append(f"{H.fmt_ms(st.median)} ({H.fmt_ratio(entry['ratio'])})" if st else "—")
+            if st:
+                row.append(f"{H.fmt_ms(st.median)} ({H.fmt_ratio(entry['ratio'])})")
+            elif str(entry.get("skipped")).startswith("too slow"):
+                row.append(f"≈{H.fmt_ms(entry['first_call_s'])} (1 call)")
+            else:
+                row.append("—")
         rows.append(row)
     out += [H.markdown_table(["method"] + [r["shape"] for r in shapes], rows), ""]
     out += ["## Peak memory of forward+backward (MiB, ratio to floor)", ""]
@@ -600,6 +610,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-seconds-per-shape", type=float, default=None,
                    help="lower the repetitions so each shape is timed in about this long "
                         "(default 40, quick 8)")
+    p.add_argument("--max-call-s", type=float, default=4.0,
+                   help="do not time an (uncompiled) method whose first call took longer; "
+                        "its single-call time is reported instead")
     p.add_argument("--memory-budget-gib", type=float, default=4.0,
                    help="skip methods whose estimated memory exceeds this")
     p.add_argument("--no-memory", action="store_true", help="do not measure peak memory")

@@ -257,6 +257,11 @@ class _SpMMCachedTranspose(torch.autograd.Function):
         return None, None, torch.sparse.mm(ctx.adj_t, grad)
 
 
+def _dense_reason(n: int) -> str:
+    return (f"over the memory budget: a dense N x N matrix is {n * n * 4 / GIB:.1f} GiB, "
+            "and building P holds three")
+
+
 def make_method(name: str, case: Case, s: float, budget_bytes: float, mode: str
                 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """Build one method for one case; raises SkipMethodError with a reason when it cannot run.
@@ -274,12 +279,12 @@ def make_method(name: str, case: Case, s: float, budget_bytes: float, mode: str
             raise SkipMethodError(f"graphkan not importable ({exc})") from exc
         method = name.split()[1]
         if method == "dense" and 3 * n * n * 4 + 4 * act > budget_bytes:
-            raise SkipMethodError(f"dense N x N needs ~{3 * n * n * 4 / GIB:.1f} GiB > budget")
+            raise SkipMethodError(_dense_reason(n))
         module = SpectralModulation(s=s, cached=True, method=method)
         return lambda x: module(x, edge_index)
     if name == "dense P (precomputed)":
         if 3 * n * n * 4 + 4 * act > budget_bytes:
-            raise SkipMethodError(f"dense N x N needs ~{3 * n * n * 4 / GIB:.1f} GiB > budget")
+            raise SkipMethodError(_dense_reason(n))
         a = torch.zeros(n, n)
         a.index_put_((edge_index[1], edge_index[0]), edge_norm(edge_index, n), accumulate=True)
         p = (1 - s) * a + s * (a @ a)
@@ -344,9 +349,10 @@ def run_case(case: Case, methods: list[str], args: argparse.Namespace,
         fns: dict[str, Callable[[], Any]] = {}
         for name in methods:
             entry = result["methods"].setdefault(
-                name, {"skipped": {}, "rel_err": {}, "stats": {}})
+                name, {"skipped": {}, "rel_err": {}, "stats": {}, "single_call_s": {}})
             try:
                 fn = make_method(name, case, args.s, budget, mode)
+                t0 = time.perf_counter()
                 if mode == "fwd":
                     with torch.no_grad():
                         err = H.max_rel_err(fn(x), y_ref)
@@ -354,6 +360,7 @@ def run_case(case: Case, methods: list[str], args: argparse.Namespace,
                     xr = x.detach().requires_grad_(True)
                     fn(xr).backward(g)
                     err = H.max_rel_err(xr.grad, gx_ref)
+                entry["single_call_s"][mode] = once = time.perf_counter() - t0
             except SkipMethodError as exc:
                 entry["skipped"][mode] = str(exc)
                 log(f"   skip {name} [{mode}]: {exc}")
@@ -366,6 +373,11 @@ def run_case(case: Case, methods: list[str], args: argparse.Namespace,
             if not err <= REL_TOL:
                 entry["skipped"][mode] = f"numerics: rel. error {err:.2e} > {REL_TOL:g}"
                 log(f"   NUMERICS {name} [{mode}]: rel. error {err:.2e}")
+                continue
+            if "compiled" not in name and once > args.max_call_s:
+                entry["skipped"][mode] = (f"too slow: one call took {once:.1f} s > "
+                                          f"--max-call-s {args.max_call_s:g}")
+                log(f"   skip {name} [{mode}]: {entry['skipped'][mode]}")
                 continue
             fns[name] = _step(fn, x, g, mode)
         log(f"   timing {MODES[mode]}: {len(fns)} methods")
@@ -457,7 +469,13 @@ def render_markdown(payload: dict[str, Any]) -> str:
                 entry = case["methods"].get(name, {})
                 st = entry.get("stats", {}).get(mode)
                 ratio = entry.get("ratio", {}).get(mode)
-                row.append(f"{H.fmt_ms(st.median)} ({H.fmt_ratio(ratio)})" if st else "—")
+                once = entry.get("single_call_s", {}).get(mode)
+                if st:
+                    row.append(f"{H.fmt_ms(st.median)} ({H.fmt_ratio(ratio)})")
+                elif once and entry["skipped"].get(mode, "").startswith("too slow"):
+                    row.append(f"≈{H.fmt_ms(once)} (1 call)")
+                else:
+                    row.append("—")
             rows.append(row)
         out += [H.markdown_table(["method"] + [c["short"] for c in cases], rows), ""]
     out += ["## Goals of issue 3", ""]
@@ -550,6 +568,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-seconds-per-case", type=float, default=None,
                    help="lower the repetitions so each (size, mode) is timed in about this "
                         "long (default 25, quick 3)")
+    p.add_argument("--max-call-s", type=float, default=5.0,
+                   help="do not time an (uncompiled) method whose checked call took longer; "
+                        "its single-call time is reported instead")
     p.add_argument("--memory-budget-gib", type=float, default=8.0,
                    help="skip methods whose estimated memory exceeds this")
     p.add_argument("--s", type=float, default=0.2, help="two-hop weight s of P")
