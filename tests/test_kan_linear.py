@@ -8,8 +8,19 @@ import pytest
 import torch
 from scipy.interpolate import BSpline
 
+from graphkan import _kernels
 from graphkan.functional import bspline_basis
-from graphkan.nn import KANLinear
+from graphkan.nn import KANLinear, _kan_function
+
+
+@pytest.fixture(autouse=True, params=["kernels", "torch"])
+def backend(request, monkeypatch):
+    """Every test runs on the fused C++ kernels and on the plain torch implementation."""
+    if request.param == "torch":
+        monkeypatch.setattr(_kan_function, "_use_kernels", lambda x, order: False)
+    elif not _kernels.available():
+        pytest.skip(f"fused kernels unavailable: {_kernels.unavailable_reason()}")
+    return request.param
 
 
 def reference_forward(layer: KANLinear, x: torch.Tensor) -> np.ndarray:

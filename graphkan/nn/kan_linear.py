@@ -10,7 +10,7 @@ from torch import Tensor
 from torch.nn import Parameter
 
 from graphkan.functional.bspline import bspline_basis, is_uniform_grid, make_grid
-from graphkan.nn._spline_linear import spline_linear
+from graphkan.nn._kan_function import kan_linear
 
 _OUT_OF_GRID = ("ignore", "warn", "clamp")
 
@@ -186,26 +186,33 @@ class KANLinear(torch.nn.Module):
         self._check_input(x)
         shape = x.shape
         x = x.reshape(-1, self.in_features)
-        base = F.linear(self.base_activation(x), self.base_weight, self.bias)
-        spline_in = x
-        if self.out_of_grid != "ignore":
-            low = self.grid[:, self.spline_order]
-            high = self.grid[:, -self.spline_order - 1]
-            if self.out_of_grid == "clamp":
-                spline_in = torch.minimum(torch.maximum(x, low), high)
-            else:
-                outside = int(((x < low) | (x > high)).sum())
-                if outside:
-                    warnings.warn(
-                        f"KANLinear: {outside} of {x.numel()} inputs lie outside the grid "
-                        "range; there the splines no longer sum to one (call update_grid "
-                        "or use out_of_grid='clamp')",
-                        RuntimeWarning,
-                        stacklevel=2,
-                    )
-        weight = self.scaled_spline_weight().reshape(self.out_features, -1)
-        spline = spline_linear(spline_in, self.grid, weight, self.spline_order, self._uniform)
-        return (base + spline).reshape(*shape[:-1], self.out_features)
+        k = self.spline_order
+        if self.out_of_grid == "warn" and not torch.compiler.is_compiling():
+            low, high = self.grid[:, k], self.grid[:, -k - 1]
+            outside = int(((x < low) | (x > high)).sum())
+            if outside:
+                warnings.warn(
+                    f"KANLinear: {outside} of {x.numel()} inputs lie outside the grid "
+                    "range; there the splines no longer sum to one (call update_grid "
+                    "or use out_of_grid='clamp')",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+        clamp = self.out_of_grid == "clamp"
+        spline = self.scaled_spline_weight()
+        if isinstance(self.base_activation, torch.nn.SiLU):
+            # SiLU is fused into the feature block: one product with [w_b | w_s c].
+            weight = torch.cat([self.base_weight.unsqueeze(-1), spline], dim=-1)
+            out = kan_linear(
+                x, self.grid, weight.reshape(self.out_features, -1), k, self._uniform, True, clamp
+            )
+            if self.bias is not None:
+                out = out + self.bias
+        else:
+            base = F.linear(self.base_activation(x), self.base_weight, self.bias)
+            weight = spline.reshape(self.out_features, -1)
+            out = base + kan_linear(x, self.grid, weight, k, self._uniform, False, clamp)
+        return out.reshape(*shape[:-1], self.out_features)
 
     # ------------------------------------------------------------------ grids
     def _spline_values(self, x: Tensor, grid: Tensor, coefficients: Tensor) -> Tensor:
