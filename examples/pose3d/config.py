@@ -31,6 +31,8 @@ MODEL_KEYS = (
     "s",
     "grid_size",
     "spline_order",
+    "learnable_modulation",
+    "center_input",
 )
 
 
@@ -61,6 +63,14 @@ class Config:
     grid_size: int = _opt(5, "B-spline grid size G", "model")
     spline_order: int = _opt(3, "B-spline order k", "model")
     dropout: float = _opt(0.2, "dropout after each PoseKAN layer", "model")
+    learnable_modulation: bool = _opt(
+        False,
+        "paper variant: learn a weight per skeleton edge (breaks the left/right symmetry)",
+        "model",
+    )
+    center_input: bool = _opt(
+        False, "subtract the root's 2D position from the input (root-relative 2D)", "model"
+    )
     # optimisation
     epochs: int = _opt(30, "training epochs", "train")
     batch_size: int = _opt(64, "mini-batch size", "train")
@@ -83,6 +93,11 @@ class Config:
         """Check ranges and names; raise ValueError naming expected vs received."""
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.learnable_modulation and self.variant != "paper":
+            raise ValueError(
+                "learnable_modulation is an option of the paper variant (the official one "
+                f"always learns its adjacency offset Q), got variant={self.variant!r}"
+            )
         if self.num_joints not in (16, 17):
             raise ValueError(f"num_joints must be 16 or 17, got {self.num_joints}")
         positive = (
@@ -152,17 +167,24 @@ def _coerce(cls: type, name: str, value: Any) -> Any:
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": {
-        "hidden": 64,
+        # Budget: ~100k training samples of a 64k-parameter model (about 2-5 minutes on
+        # one core, depending on how busy the machine is), measured in docs/pose3d.md.
+        "hidden": 32,
         "num_blocks": 2,
         "layers_per_block": 2,
-        "epochs": 6,
-        "batch_size": 64,
-        "lr": 2e-3,
-        "lr_decay_every": 1,
-        "lr_decay": 0.9,
-        "dropout": 0.1,
         "frame_stride": 2,
-        "threads": 2,
+        "epochs": 12,
+        "lr": 3e-3,
+        "lr_decay": 0.9,
+        "lr_decay_every": 1,
+        "dropout": 0.1,
+        # Two changes of substance, both measured in docs/pose3d.md: root-relative 2D input
+        # and a learnable weight per edge (the only way the paper layer can tell left from
+        # right joints apart).
+        "center_input": True,
+        "learnable_modulation": True,
+        # One thread: on a busy 2-core machine two OpenMP threads were 10-100x slower.
+        "threads": 1,
     },
 }
 

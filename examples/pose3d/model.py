@@ -132,6 +132,13 @@ class PoseKAN(nn.Module):
         grid_size: B-spline grid size (default: 5).
         spline_order: B-spline order (default: 3).
         dropout: dropout probability (default: 0.2).
+        learnable_modulation: paper variant only: a learnable weight per directed edge
+            added to Â (zero-initialised; the "learnable modulation matrix" of the paper's
+            Discussion). It is the paper variant's only joint-specific parameter, see
+            docs/pose3d.md (default: False).
+        center_input: subtract the root joint's 2D position from the input, so the layers
+            see the pose relative to the hip rather than its place in the image
+            (default: False, as in the paper).
 
     Shapes:
         - x: ``(B, J, 2)`` screen-normalised 2D keypoints -> ``(B, J, 3)`` root-relative 3D
@@ -150,6 +157,8 @@ class PoseKAN(nn.Module):
         grid_size: int = 5,
         spline_order: int = 3,
         dropout: float = 0.2,
+        learnable_modulation: bool = False,
+        center_input: bool = False,
     ) -> None:
         super().__init__()
         if variant not in ("paper", "official"):
@@ -162,6 +171,7 @@ class PoseKAN(nn.Module):
                 f"edge_index refers to joint {int(edge_index.max())} but num_joints={num_joints}"
             )
         self.variant = variant
+        self.center_input = bool(center_input)
         self.num_joints = num_joints
         self.hidden = hidden
         self.num_blocks = num_blocks
@@ -172,10 +182,20 @@ class PoseKAN(nn.Module):
         kan = {"s": s, "grid_size": grid_size, "spline_order": spline_order}
 
         if variant == "paper":
+            extra = (
+                {"learnable_modulation": True, "num_edges": int(edge_index.shape[1])}
+                if learnable_modulation
+                else {}
+            )
 
             def make(i: int, o: int) -> nn.Module:
-                return GraphKANConv(i, o, residual="input", **kan)
+                return GraphKANConv(i, o, residual="input", **kan, **extra)
         else:
+            if learnable_modulation:
+                raise ValueError(
+                    "learnable_modulation applies to the paper variant; the official variant "
+                    "always learns its J x J offset Q"
+                )
             adjacency = torch.zeros(num_joints, num_joints)
             adjacency[edge_index[0], edge_index[1]] = 1.0
             adjacency = ((adjacency + adjacency.T) > 0).float()
@@ -207,6 +227,8 @@ class PoseKAN(nn.Module):
             raise ValueError(
                 f"PoseKAN expects input of shape (B, {self.num_joints}, 2), got {tuple(x.shape)}"
             )
+        if self.center_input:
+            x = x - x[:, :1]
         h = self.drop(self._layer(self.start, x, x))
         x0 = h  # the initial residual with F channels (see the module docstring)
         for block in self.blocks:
@@ -288,4 +310,6 @@ def build_model(config: Any, edge_index: Tensor) -> PoseKAN:
         grid_size=config.grid_size,
         spline_order=config.spline_order,
         dropout=config.dropout,
+        learnable_modulation=getattr(config, "learnable_modulation", False),
+        center_input=getattr(config, "center_input", False),
     )

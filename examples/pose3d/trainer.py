@@ -178,7 +178,8 @@ def describe_parameter_counts(config: Config, edge_index: torch.Tensor) -> str:
     counts = {}
     state = torch.get_rng_state()  # building the other variant must not shift the seed
     for variant in ("paper", "official"):
-        cfg = Config(**{**config.to_dict(), "variant": variant})
+        lm = config.learnable_modulation and variant == "paper"
+        cfg = Config(**{**config.to_dict(), "variant": variant, "learnable_modulation": lm})
         counts[variant] = count_parameters(build_model(cfg, edge_index))
     torch.set_rng_state(state)
     return (

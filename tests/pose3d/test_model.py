@@ -152,3 +152,40 @@ def test_kan_layers_are_listed_by_name():
     assert "start.kan" in layers and "end.kan" in layers
     assert "blocks.0.layers.0.kan" in layers
     assert len(layers) == 1 + (TINY["layers_per_block"] + 1) + 1
+
+
+def test_paper_variant_is_equivariant_to_the_left_right_swap():
+    # The literal paper layer has no joint-specific parameter and the skeleton graph is
+    # left/right symmetric: relabelling left and right joints of the input relabels the
+    # output the same way. The model cannot tell which side a joint is on.
+    model = _tiny("paper").eval()
+    perm = H36M_16.flip_permutation()
+    x = torch.randn(4, 16, 2)
+    assert torch.allclose(model(x[:, perm]), model(x)[:, perm], atol=1e-5)
+
+
+def test_learnable_modulation_breaks_the_symmetry():
+    model = _tiny("paper", learnable_modulation=True).eval()
+    conv = model.blocks[0].layers[0]
+    assert conv.modulation.shape == (H36M_16.edge_index().shape[1],)
+    # 5 layers x 30 directed edges
+    assert count_parameters(model) == count_parameters(_tiny("paper")) + 5 * 30
+    perm = H36M_16.flip_permutation()
+    x = torch.randn(4, 16, 2)
+    assert torch.allclose(model(x[:, perm]), model(x)[:, perm], atol=1e-5)  # zero init
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("modulation"):
+                p.uniform_(-0.5, 0.5)
+    assert not torch.allclose(model(x[:, perm]), model(x)[:, perm], atol=1e-3)
+    with pytest.raises(ValueError, match="paper variant"):
+        _tiny("official", learnable_modulation=True)
+
+
+def test_center_input_makes_the_model_translation_invariant():
+    x = torch.randn(3, 16, 2)
+    shift = torch.tensor([0.3, -0.2])
+    model = _tiny("paper", center_input=True).eval()
+    assert torch.allclose(model(x + shift), model(x), atol=1e-5)
+    plain = _tiny("paper").eval()
+    assert not torch.allclose(plain(x + shift), plain(x), atol=1e-3)
