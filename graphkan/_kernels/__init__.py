@@ -51,7 +51,11 @@ def _load() -> ModuleType | None:
 
 
 def available() -> bool:
-    """Whether the fused kernels are built (builds them on the first call)."""
+    """Whether the fused kernels are built (builds them on the first eager call)."""
+    if _module is not None:
+        return True
+    if _failed is not None or torch.compiler.is_compiling():
+        return False  # never build while tracing: a compiled graph uses what eager had
     return _load() is not None
 
 

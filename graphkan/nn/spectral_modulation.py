@@ -29,6 +29,11 @@ class _Graph(NamedTuple):
     num_nodes: int
 
 
+def _same_key(old: tuple, new: tuple) -> bool:
+    """Memo keys match: the same graph objects (identity), versions and settings."""
+    return all(a is b for a, b in zip(old[:3], new[:3], strict=True)) and old[3:] == new[3:]
+
+
 class SpectralModulation(MessagePassing):
     r"""Multi-hop propagation by the spectral modulation filter of the `"PoseKAN:
     Adaptive Graph Kolmogorov-Arnold Networks for 3D Human Pose Estimation"`
@@ -259,21 +264,26 @@ class SpectralModulation(MessagePassing):
         compiling = torch.compiler.is_compiling()
         key = None
         if not compiling:
-            if self.cached and self._memo is not None:
-                return self._memo[1]
-            tensors = (edge_index, edge_weight, edge_modulation)
+            memo = self._memo
+            if self.cached and memo is not None:
+                return memo[1]
+            # The graph tensors themselves are part of the key (compared with `is`, so a
+            # freed tensor's id reused by a new one can never hit), with their versions.
             key = (
+                edge_index,
+                edge_weight,
+                edge_modulation,
+                getattr(edge_index, "_version", 0),
+                None if edge_weight is None else edge_weight._version,
+                None if edge_modulation is None else edge_modulation._version,
                 self.s,
                 self.method,
                 x.dtype,
                 x.device,
                 x.size(-2),
-                tuple(
-                    (id(t), getattr(t, "_version", 0)) if t is not None else None for t in tensors
-                ),
             )
-            if self._memo is not None and self._memo[0] == key:
-                return self._memo[1]
+            if memo is not None and _same_key(memo[0], key):
+                return memo[1]
         graph = self.normalized_graph(x, edge_index, edge_weight, edge_modulation)
         method = self._choose(graph)
         if method == "dense":
