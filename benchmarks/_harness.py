@@ -170,6 +170,21 @@ def summarize(samples: Sequence[float], number: int) -> Stats:
     return Stats(statistics.median(data), q1, q3, len(data), number, list(samples))
 
 
+def paired_ratio(value: Stats | None, reference: Stats | None) -> float | None:
+    """Median over rounds of ``value``'s sample / ``reference``'s sample of the same round.
+
+    Both come from one :func:`interleaved` call, so sample ``r`` of each was taken in round
+    ``r``, moments apart: a load change that slows one round slows both, and the ratio
+    cancels it. This is steadier than the ratio of the two medians on a busy machine.
+    """
+    if value is None or reference is None:
+        return None
+    if len(value.samples) != len(reference.samples) or not value.samples:
+        return value.median / reference.median
+    return statistics.median(
+        a / b for a, b in zip(value.samples, reference.samples, strict=True))
+
+
 def _time_once(fn: Callable[[], Any], number: int) -> float:
     start = time.perf_counter()
     for _ in range(number):

@@ -437,8 +437,7 @@ def run_shape(shape: tuple[int, int, int], methods: list[str], args: argparse.Na
     floor = result["methods"].get(ALL_METHODS[0], {})
     for entry in result["methods"].values():
         st = entry.get("stats")
-        entry["ratio"] = (st.median / floor["stats"].median
-                          if st is not None and floor.get("stats") is not None else None)
+        entry["ratio"] = H.paired_ratio(st, floor.get("stats"))
         peak, fpeak = entry.get("peak_bytes"), floor.get("peak_bytes")
         entry["memory_ratio"] = peak / fpeak if peak is not None and fpeak else None
     return result
@@ -462,30 +461,27 @@ def evaluate_goals(shapes: list[dict[str, Any]]) -> list[dict[str, Any]]:
     def get(res: dict[str, Any], method: str, key: str) -> Any:
         return res["methods"].get(method, {}).get(key)
 
-    def median(res: dict[str, Any], method: str) -> float | None:
-        st = get(res, method, "stats")
-        return st.median if st is not None else None
+    def fastest(res: dict[str, Any], prefix: str) -> H.Stats | None:
+        timed = [e["stats"] for m, e in res["methods"].items()
+                 if m.startswith(prefix) and e.get("stats") is not None]
+        return min(timed, key=lambda st: st.median, default=None)
 
     for res in shapes:
         shp = res["shape"]
-        eager = median(res, "graphkan KANLinear")
-        comp = median(res, "graphkan KANLinear (compiled)")
-        best = min([t for t in (eager, comp) if t is not None], default=None)
-        floor = median(res, ALL_METHODS[0])
+        best = fastest(res, "graphkan KANLinear")
+        eager = get(res, "graphkan KANLinear", "stats")
+        floor = get(res, ALL_METHODS[0], "stats")
         if res["in"] == 2:
             add("input layer fwd+bwd <= 1.5 ms (best graphkan)", shp,
-                best * 1e3 if best else None, 1.5)
+                best.median * 1e3 if best else None, 1.5)
             continue
-        add("fwd+bwd <= 1.2x floor (best graphkan)", shp,
-            best / floor if best and floor else None, 1.2)
-        add("eager fwd+bwd <= 2x floor", shp, eager / floor if eager and floor else None, 2.0)
+        add("fwd+bwd <= 1.2x floor (best graphkan)", shp, H.paired_ratio(best, floor), 1.2)
+        add("eager fwd+bwd <= 2x floor", shp, H.paired_ratio(eager, floor), 2.0)
         add("peak memory <= 1.3x floor's (eager)", shp,
             get(res, "graphkan KANLinear", "memory_ratio"), 1.3)
         for peer in ("flashkan", "inkan"):
-            times = [median(res, m) for m in res["methods"] if m.startswith(peer)]
-            times = [t for t in times if t is not None]
             add(f"faster than {peer} (best graphkan / best {peer})", shp,
-                best / min(times) if best and times else None, 1.0)
+                H.paired_ratio(best, fastest(res, peer)), 1.0)
         for key in ("y_fp32", "grad_x_fp32"):
             ex = res["methods"].get("graphkan KANLinear", {}).get("exactness", {})
             if key in ex:
@@ -501,7 +497,8 @@ def render_markdown(payload: dict[str, Any]) -> str:
     out = [f"# KAN layer benchmark ({'quick' if payload['config']['quick'] else 'full'})",
            "", H.env_markdown(payload["env"]), "",
            "Forward+backward per call. Ratios are to the floor "
-           "`nn.Linear(9·in, out)` on a precomputed input, in the same run. Cells: "
+           "`nn.Linear(9·in, out)` on a precomputed input, in the same run: the median over "
+           "rounds of the per-round ratio (both timed moments apart). Cells: "
            "median ms (ratio to floor). '—': skipped (see details).", ""]
     rows = []
     for name in methods:
@@ -601,12 +598,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action="store_true",
                    help="keep the torch.compile methods even with --quick")
     p.add_argument("--reps", type=int, default=None,
-                   help="interleaved samples per method (default 15, quick 5)")
+                   help="interleaved samples per method (default 25, quick 7)")
     p.add_argument("--warmup", type=int, default=None,
                    help="untimed calls per method first (default 2, quick 1)")
     p.add_argument("--min-sample-ms", type=float, default=None,
                    help="each sample repeats its method until it lasts this long "
-                        "(default 20, quick 5)")
+                        "(default 10, quick 5)")
     p.add_argument("--max-seconds-per-shape", type=float, default=None,
                    help="lower the repetitions so each shape is timed in about this long "
                         "(default 40, quick 8)")
@@ -633,9 +630,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = build_parser().parse_args(argv)
     argv = sys.argv if argv is None else ["benchmarks/kan.py", *argv]
     q = args.quick
-    args.reps = args.reps or (5 if q else 15)
+    args.reps = args.reps or (7 if q else 25)
     args.warmup = args.warmup if args.warmup is not None else (1 if q else 2)
-    args.min_sample_ms = args.min_sample_ms or (5.0 if q else 20.0)
+    args.min_sample_ms = args.min_sample_ms or (5.0 if q else 10.0)
     args.max_seconds_per_shape = args.max_seconds_per_shape or (8.0 if q else 40.0)
     threads = H.set_threads(args.threads)
     shapes = args.shapes or ([(1024, 240, 240), (1024, 2, 240)] if q else

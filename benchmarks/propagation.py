@@ -99,7 +99,7 @@ class Case:
     @property
     def short(self) -> str:
         if self.kind == "skeleton":
-            return f"B={_si(self.batch)}"
+            return f"B={self.batch}"
         return f"{_si(self.nodes)}/{_si(self.num_edges)}"
 
     @property
@@ -119,12 +119,10 @@ class Case:
 def _si(n: int | None) -> str:
     if n is None:
         return "-"
-    for unit, div in (("M", 10**6), ("k", 10**3)):
-        if n >= div and n % (div // 10) == 0:
-            value = n / div
-            return f"{value:g}{unit}"
-        if n >= div:
-            return f"{n / div:.2f}{unit}"
+    if n >= 950_000:
+        return f"{n / 1e6:.3g}M"
+    if n >= 1000:
+        return f"{n / 1e3:.3g}k"
     return str(n)
 
 
@@ -392,9 +390,8 @@ def run_case(case: Case, methods: list[str], args: argparse.Namespace,
     for entry in result["methods"].values():
         entry["ratio"] = {}
         for mode in args.modes:
-            mine, base = entry["stats"].get(mode), result["methods"].get(ref, {}).get(
-                "stats", {}).get(mode)
-            entry["ratio"][mode] = mine.median / base.median if mine and base else None
+            base = result["methods"].get(ref, {}).get("stats", {}).get(mode)
+            entry["ratio"][mode] = H.paired_ratio(entry["stats"].get(mode), base)
     return result
 
 
@@ -414,13 +411,15 @@ def _step(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, g: torch.
 
 
 # ----------------------------------------------------------------------------- goals
-def _median(case: dict[str, Any], method: str, mode: str) -> float | None:
-    st = case["methods"].get(method, {}).get("stats", {}).get(mode)
-    return st.median if st is not None else None
+def _stats(case: dict[str, Any], method: str, mode: str) -> H.Stats | None:
+    return case["methods"].get(method, {}).get("stats", {}).get(mode)
 
 
 def evaluate_goals(cases: list[dict[str, Any]], modes: list[str]) -> list[dict[str, Any]]:
-    """Issue 3's propagation goals, checked at every case where both sides were timed."""
+    """Issue 3's propagation goals, checked at every case where both sides were timed.
+
+    Every value is a paired ratio (see :func:`_harness.paired_ratio`).
+    """
     goals = []
 
     def add(goal: str, case: dict[str, Any], mode: str, value: float | None, limit: float,
@@ -431,22 +430,21 @@ def evaluate_goals(cases: list[dict[str, Any]], modes: list[str]) -> list[dict[s
 
     for case in cases:
         for mode in modes:
-            auto = _median(case, "graphkan auto", mode)
+            auto = _stats(case, "graphkan auto", mode)
             if case["kind"] == "skeleton":
-                ref = _median(case, "dense P (precomputed)", mode)
                 add("auto <= 1.1x dense precomputed P", case, mode,
-                    auto / ref if auto and ref else None, 1.1, "le")
-                pyg = _median(case, "PyG gather/scatter", mode)
+                    H.paired_ratio(auto, _stats(case, "dense P (precomputed)", mode)), 1.1, "le")
                 add("auto >= 10x faster than PyG gather/scatter", case, mode,
-                    pyg / auto if auto and pyg else None, 10.0, "ge")
+                    H.paired_ratio(_stats(case, "PyG gather/scatter", mode), auto), 10.0, "ge")
             else:
-                ref = _median(case, "torch.sparse CSR x2", mode)
                 add("auto <= 1.2x two torch.sparse CSR products", case, mode,
-                    auto / ref if auto and ref else None, 1.2, "le")
-            paths = [t for t in (_median(case, "graphkan dense", mode),
-                                 _median(case, "graphkan sparse", mode)) if t]
+                    H.paired_ratio(auto, _stats(case, "torch.sparse CSR x2", mode)), 1.2, "le")
+            # Against the faster of the two forced paths, i.e. the larger of the two ratios.
+            ratios = [H.paired_ratio(auto, _stats(case, f"graphkan {p}", mode))
+                      for p in ("dense", "sparse")]
+            ratios = [r for r in ratios if r is not None]
             add("auto <= 1.1x the better graphkan path", case, mode,
-                auto / min(paths) if auto and paths else None, 1.1, "le")
+                max(ratios) if ratios else None, 1.1, "le")
     return goals
 
 
@@ -458,7 +456,8 @@ def render_markdown(payload: dict[str, Any]) -> str:
     out = [f"# Propagation benchmark ({'quick' if payload['config']['quick'] else 'full'})",
            "", H.env_markdown(payload["env"]), "",
            "Ratios are to the reference of the same run and size: dense precomputed P for "
-           "skeleton batches, two torch.sparse CSR products for large graphs. "
+           "skeleton batches, two torch.sparse CSR products for large graphs; each ratio is "
+           "the median over rounds of the per-round ratio (both timed moments apart). "
            "Cells: median ms (ratio). '—': skipped (see details).", ""]
     for mode in modes:
         out += [f"## {MODES[mode]}", ""]
@@ -559,15 +558,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action="store_true",
                    help="keep the torch.compile'd method even with --quick")
     p.add_argument("--reps", type=int, default=None,
-                   help="interleaved samples per method (default 15, quick 5)")
+                   help="interleaved samples per method (default 25, quick 7)")
     p.add_argument("--warmup", type=int, default=None,
                    help="untimed calls per method first (default 2, quick 1)")
     p.add_argument("--min-sample-ms", type=float, default=None,
                    help="each sample repeats its method until it lasts this long "
-                        "(default 20, quick 5)")
+                        "(default 10, quick 5)")
     p.add_argument("--max-seconds-per-case", type=float, default=None,
                    help="lower the repetitions so each (size, mode) is timed in about this "
-                        "long (default 25, quick 3)")
+                        "long (default 12, quick 3)")
     p.add_argument("--max-call-s", type=float, default=5.0,
                    help="do not time an (uncompiled) method whose checked call took longer; "
                         "its single-call time is reported instead")
@@ -588,10 +587,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = build_parser().parse_args(argv)
     argv = sys.argv if argv is None else ["benchmarks/propagation.py", *argv]
     q = args.quick
-    args.reps = args.reps or (5 if q else 15)
+    args.reps = args.reps or (7 if q else 25)
     args.warmup = args.warmup if args.warmup is not None else (1 if q else 2)
-    args.min_sample_ms = args.min_sample_ms or (5.0 if q else 20.0)
-    args.max_seconds_per_case = args.max_seconds_per_case or (3.0 if q else 25.0)
+    args.min_sample_ms = args.min_sample_ms or (5.0 if q else 10.0)
+    args.max_seconds_per_case = args.max_seconds_per_case or (3.0 if q else 12.0)
     threads = H.set_threads(args.threads)
     cases = ([parse_size(s, args.features) for s in args.sizes] if args.sizes
              else default_cases(q))

@@ -36,6 +36,11 @@ def test_harness_statistics_and_interleaving() -> None:
     timed = calls[2:]  # one warm-up call each (it also calibrates), then 4 rounds x 2
     assert len(timed) == 8 and timed.count("a") == timed.count("b") == 4
     assert timed[0] != timed[2]
+    # Paired ratios cancel a load change that hits both methods in the same round.
+    slow = harness.summarize([2.0, 20.0, 4.0], number=1)
+    fast = harness.summarize([1.0, 10.0, 2.0], number=1)
+    assert harness.paired_ratio(slow, fast) == 2.0
+    assert harness.paired_ratio(None, fast) is None
 
 
 def test_peak_memory_counts_a_known_allocation() -> None:
