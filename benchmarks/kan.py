@@ -495,7 +495,8 @@ def render_markdown(payload: dict[str, Any]) -> str:
     """Ratio table, goals, and per-shape details (time, IQR, memory, exactness)."""
     shapes, methods = payload["shapes"], payload["config"]["methods"]
     out = [f"# KAN layer benchmark ({'quick' if payload['config']['quick'] else 'full'})",
-           "", H.env_markdown(payload["env"]), "",
+           "", H.env_markdown(payload["env"]),
+           f"- graphkan KANLinear backend: {payload['env'].get('graphkan_kernels')}", "",
            "Forward+backward per call. Ratios are to the floor "
            "`nn.Linear(9·in, out)` on a precomputed input, in the same run: the median over "
            "rounds of the per-round ratio (both timed moments apart). Cells: "
@@ -625,6 +626,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _graphkan_kernels() -> str:
+    """Whether graphkan's fused C++ kernels are in use (else its torch fallback)."""
+    try:
+        from graphkan import _kernels
+    except ImportError:
+        return "graphkan has no _kernels module"
+    try:
+        if _kernels.available():
+            return "fused C++ kernels"
+        reason = getattr(_kernels, "unavailable_reason", lambda: None)()
+        return f"torch fallback ({reason})"
+    except Exception as exc:  # never let a probe stop the benchmark
+        return f"unknown ({type(exc).__name__}: {exc})"
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the benchmark; returns the payload also written to JSON."""
     args = build_parser().parse_args(argv)
@@ -646,6 +662,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     torch._dynamo.config.recompile_limit = 64
     env = H.env_info(threads, ["graphkan", "numpy", "scipy", "flashkan", "inkan", "pykan"],
                      argv)
+    env["graphkan_kernels"] = _graphkan_kernels()
     log = H.log_to_stderr
     log(f"KAN benchmark: {len(shapes)} shapes, {len(methods)} methods, {threads} thread(s), "
         f"{env['cpu']}")
