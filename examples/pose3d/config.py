@@ -80,6 +80,11 @@ class Config:
     alpha: float = _opt(0.03, "loss weight of the MAE term: (1-a) MSE + a MAE", "train")
     flip_train: bool = _opt(True, "random horizontal flip augmentation in training", "train")
     flip_test: bool = _opt(True, "average with the flipped input at validation/test", "train")
+    max_train_minutes: float = _opt(
+        0.0,
+        "safety valve: stop after the epoch that crosses this much training time (0: off)",
+        "train",
+    )
     seed: int = _opt(0, "random seed (model init, shuffling, dropout, flips)", "train")
     threads: int = _opt(0, "torch intra-op threads (0: leave torch's default)", "train")
     eval_batch_size: int = _opt(1024, "batch size for validation and evaluation", "train")
@@ -167,15 +172,15 @@ def _coerce(cls: type, name: str, value: Any) -> Any:
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": {
-        # Budget: ~100k training samples of a 64k-parameter model (about 2-5 minutes on
-        # one core, depending on how busy the machine is), measured in docs/pose3d.md.
+        # Budget: 20 epochs x 16.5k frames of a 64k-parameter model, about 3 minutes on an
+        # idle core (docs/pose3d.md); the time valve keeps a busy machine within budget.
         "hidden": 32,
         "num_blocks": 2,
         "layers_per_block": 2,
-        "frame_stride": 2,
-        "epochs": 12,
+        "frame_stride": 1,
+        "epochs": 20,
         "lr": 3e-3,
-        "lr_decay": 0.9,
+        "lr_decay": 0.92,
         "lr_decay_every": 1,
         "dropout": 0.1,
         # Two changes of substance, both measured in docs/pose3d.md: root-relative 2D input
@@ -185,6 +190,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "learnable_modulation": True,
         # One thread: on a busy 2-core machine two OpenMP threads were 10-100x slower.
         "threads": 1,
+        "max_train_minutes": 5.5,
     },
 }
 

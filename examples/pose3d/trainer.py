@@ -274,6 +274,7 @@ def train(
     n = len(train_set)
     log(f"training on {n} frames, validating on {len(val_set)} frames -> {run_dir}")
     total_start = time.perf_counter()
+    stopped_early = 0
     for epoch in range(start_epoch + 1, config.epochs + 1):
         model.train()
         t0 = time.perf_counter()
@@ -347,6 +348,18 @@ def train(
             f"lr {lr:.2e}  time {train_time:6.1f}s + {val_time:4.1f}s  "
             f"{row['samples_per_s']:7.1f} samples/s{'  *best' if improved else ''}"
         )
+        elapsed_min = (time.perf_counter() - total_start) / 60.0
+        if (
+            config.max_train_minutes > 0
+            and elapsed_min > config.max_train_minutes
+            and (epoch < config.epochs)
+        ):
+            stopped_early = epoch
+            log(
+                f"time budget: {elapsed_min:.1f} min > max_train_minutes="
+                f"{config.max_train_minutes}; stopping after epoch {epoch}/{config.epochs}"
+            )
+            break
 
     if not history:
         raise ValueError(
@@ -356,6 +369,8 @@ def train(
     summary = {
         "run_dir": str(run_dir),
         "epochs": config.epochs,
+        "epochs_done": history[-1]["epoch"],
+        "stopped_early_by_time_budget": bool(stopped_early),
         "best_epoch": best_epoch,
         "best_val_mpjpe": best_val,
         "final_val_mpjpe": history[-1]["val_mpjpe"],

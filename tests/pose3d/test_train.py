@@ -210,3 +210,13 @@ def test_sigkill_mid_run_then_resume_matches_an_uninterrupted_run(tmp_path):
     for a, b in zip(hist_k, hist_r, strict=True):
         for key in ("train_loss", "val_mpjpe", "val_pa_mpjpe", "lr"):
             assert a[key] == b[key], (a["epoch"], key)
+
+
+def test_time_budget_stops_after_the_epoch_that_crosses_it(tmp_path):
+    lines = []
+    summary = train(
+        _config(tmp_path, epochs=3, max_train_minutes=1e-6), data=DATA, log=lines.append
+    )
+    assert summary["epochs_done"] == 1 and summary["stopped_early_by_time_budget"]
+    assert any("time budget" in line for line in lines)
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["epoch"] == 1
