@@ -137,15 +137,48 @@ inline bool evaluate(const T* t, int64_t m, int k, bool uniform, T x, int64_t* s
 }
 
 // Fast path for cubic splines on uniform grids, one row at a time in two phases: a
-// branch-free, vectorisable pass computing each input's span and weights, then the writes.
-// On a uniform grid the position on the grid, clamped to [0, m - 1], gives exactly zero
-// real bases (and derivatives) beyond the ends, so no inside test is needed (order 3).
+// branch-free pass that the compiler vectorises, computing each input's span and its four
+// weights (or their x-derivatives), then the scattered writes. On a uniform grid the
+// position on the grid, clamped to [0, m - 1], gives exactly zero real bases (and
+// derivatives) beyond the ends, so no inside test is needed; NaN inputs are handled by
+// the caller.
+template <typename T>
+__attribute__((noinline)) void cubic_weights(
+    const T* __restrict x, const T* __restrict t0, const T* __restrict inv_h,
+    const T* __restrict lo, const T* __restrict hi, int32_t* __restrict first,
+    T* __restrict w0, T* __restrict w1, T* __restrict w2, T* __restrict w3, int64_t in,
+    T last, int32_t last_span, bool clamp, bool derivative) {
+  for (int64_t p = 0; p < in; ++p) {
+    T xv = x[p];
+    if (clamp) xv = xv < lo[p] ? lo[p] : (xv > hi[p] ? hi[p] : xv);
+    T pos = (xv - t0[p]) * inv_h[p];
+    pos = pos > T(0) ? pos : T(0);  // also maps NaN to 0
+    pos = pos < last ? pos : last;
+    int32_t span = static_cast<int32_t>(pos);
+    span = span < last_span ? span : last_span;
+    const T u = pos - static_cast<T>(span);
+    const T v = T(1) - u, u2 = u * u, v2 = v * v;
+    first[p] = span - 3;
+    if (!derivative) {
+      const T a = v2 * v * T(1.0 / 6.0), d = u2 * u * T(1.0 / 6.0);
+      const T b = u2 * (T(0.5) * u - T(1)) + T(2.0 / 3.0);
+      w0[p] = a; w1[p] = b; w2[p] = T(1) - a - b - d; w3[p] = d;
+    } else {
+      const T a = -T(0.5) * v2 * inv_h[p], d = T(0.5) * u2 * inv_h[p];
+      const T b = u * (T(1.5) * u - T(2)) * inv_h[p];
+      w0[p] = a; w1[p] = b; w2[p] = -(a + b + d); w3[p] = d;
+    }
+  }
+}
+
 template <typename T>
 struct CubicRow {
   std::vector<T> t0, inv_h, lo, hi, w0, w1, w2, w3;
-  std::vector<int64_t> j;
-  explicit CubicRow(const T* grid, int64_t in, int64_t m)
-      : t0(in), inv_h(in), lo(in), hi(in), w0(in), w1(in), w2(in), w3(in), j(in) {
+  std::vector<int32_t> first;
+  int64_t in, m;
+  CubicRow(const T* grid, int64_t in_, int64_t m_)
+      : t0(in_), inv_h(in_), lo(in_), hi(in_), w0(in_), w1(in_), w2(in_), w3(in_), first(in_),
+        in(in_), m(m_) {
     for (int64_t p = 0; p < in; ++p) {
       const T* t = grid + p * m;
       t0[p] = t[0];
@@ -154,30 +187,10 @@ struct CubicRow {
       hi[p] = t[m - 4];
     }
   }
-  // Weights (or their x-derivatives) of row x; NaN inputs get span 0 and NaN weights.
-  void compute(const T* x, int64_t in, int64_t m, bool clamp, bool derivative) {
-    const T last = static_cast<T>(m - 1);
-    const int64_t last_span = m - 2;
-    for (int64_t p = 0; p < in; ++p) {
-      T xv = x[p];
-      if (clamp) xv = std::min(std::max(xv, lo[p]), hi[p]);
-      T pos = (xv - t0[p]) * inv_h[p];
-      pos = pos < T(0) ? T(0) : (pos > last ? last : pos);
-      int64_t span = static_cast<int64_t>(pos == pos ? pos : T(0));
-      span = span > last_span ? last_span : span;
-      const T u = pos - static_cast<T>(span);
-      const T v = T(1) - u, u2 = u * u, v2 = v * v;
-      j[p] = span;
-      if (!derivative) {
-        const T a = v2 * v * T(1.0 / 6.0), d = u2 * u * T(1.0 / 6.0);
-        const T b = u2 * (T(0.5) * u - T(1)) + T(2.0 / 3.0);
-        w0[p] = a; w1[p] = b; w2[p] = T(1) - a - b - d; w3[p] = d;
-      } else {
-        const T a = -T(0.5) * v2 * inv_h[p], d = T(0.5) * u2 * inv_h[p];
-        const T b = u * (T(1.5) * u - T(2)) * inv_h[p];
-        w0[p] = a; w1[p] = b; w2[p] = -(a + b + d); w3[p] = d;
-      }
-    }
+  void compute(const T* x, bool clamp, bool derivative) {
+    cubic_weights<T>(x, t0.data(), inv_h.data(), lo.data(), hi.data(), first.data(), w0.data(),
+                     w1.data(), w2.data(), w3.data(), in, static_cast<T>(m - 1),
+                     static_cast<int32_t>(m - 2), clamp, derivative);
   }
 };
 
@@ -192,14 +205,14 @@ void features_impl(const T* x, const T* grid, const T* base, T* out, int64_t row
       CubicRow<T> row(grid, in, m);
       for (int64_t r = begin; r < end; ++r) {
         const T* xr = x + r * in;
-        row.compute(xr, in, m, clamp, false);
+        row.compute(xr, clamp, false);
         T* dst = out + r * in * width;
         std::fill(dst, dst + in * width, T(0));
         for (int64_t p = 0; p < in; ++p) {
           T* cell = dst + p * width;
           if (base != nullptr) cell[0] = base[r * in + p];
           cell += offset;
-          const int64_t first = row.j[p] - 3;
+          const int64_t first = row.first[p];
           const T w[4] = {row.w0[p], row.w1[p], row.w2[p], row.w3[p]};
           if (first >= 0 && first + 3 < n) {
             cell[first] = w[0]; cell[first + 1] = w[1]; cell[first + 2] = w[2];
@@ -251,13 +264,13 @@ void grad_x_impl(const T* x, const T* grid, const T* grad, const T* base_grad, T
       CubicRow<T> row(grid, in, m);
       for (int64_t r = begin; r < end; ++r) {
         const T* xr = x + r * in;
-        row.compute(xr, in, m, clamp, true);
+        row.compute(xr, clamp, true);
         for (int64_t p = 0; p < in; ++p) {
           const T* g = grad + (r * in + p) * width;
           T acc = base_grad != nullptr ? g[0] * base_grad[r * in + p] : T(0);
           g += offset;
           const bool clamped = clamp && (xr[p] < row.lo[p] || xr[p] > row.hi[p]);
-          const int64_t first = row.j[p] - 3;
+          const int64_t first = row.first[p];
           const T w[4] = {row.w0[p], row.w1[p], row.w2[p], row.w3[p]};
           if (!clamped) {
             if (first >= 0 && first + 3 < n) {
