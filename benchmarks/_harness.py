@@ -261,6 +261,50 @@ def interleaved(
     return stats
 
 
+def interleaved_groups(
+    methods: dict[str, Callable[[], Any]],
+    reference: str,
+    call_s: dict[str, float],
+    factor: float = 10.0,
+    max_total_s: float | None = None,
+    **kwargs: Any,
+) -> tuple[dict[str, Stats], dict[str, Stats]]:
+    """:func:`interleaved`, with methods over ``factor`` x the reference timed apart.
+
+    A method a hundred times slower than the rest would stretch every round to seconds,
+    so paired samples would no longer be moments apart. Such methods get their own rounds,
+    each with the reference again, and are paired with *that* reference timing.
+
+    Args:
+        methods: Name -> callable (the reference included).
+        reference: Name of the reference method.
+        call_s: Name -> time of one (post-warm-up) call, to sort methods into groups.
+        factor: Slower than this multiple of the reference: timed in the second group.
+        max_total_s: Time budget of the first group (the second group gets half of it).
+        **kwargs: Passed on to :func:`interleaved`.
+
+    Returns:
+        ``(stats, reference_for)``: each method's Stats, and the reference's Stats from
+        the rounds that method was timed in (for :func:`paired_ratio`).
+    """
+    if reference not in methods:
+        stats = interleaved(methods, max_total_s=max_total_s, **kwargs)
+        return stats, {}
+    limit = factor * call_s.get(reference, math.inf)
+    slow = [n for n in methods if n != reference and call_s.get(n, 0.0) > limit]
+    fast = {n: fn for n, fn in methods.items() if n not in slow}
+    stats = interleaved(fast, max_total_s=max_total_s, **kwargs)
+    reference_for = {n: stats[reference] for n in fast}
+    if slow:
+        group = {reference: methods[reference], **{n: methods[n] for n in slow}}
+        half = None if max_total_s is None else max_total_s / 2
+        second = interleaved(group, max_total_s=half, **kwargs)
+        for n in slow:
+            stats[n] = second[n]
+            reference_for[n] = second[reference]
+    return stats, reference_for
+
+
 def peak_memory_bytes(step: Callable[[], Any]) -> int:
     """Peak extra tensor memory (bytes) that one call of ``step`` holds on the CPU.
 

@@ -391,6 +391,7 @@ def run_shape(shape: tuple[int, int, int], methods: list[str], args: argparse.Na
     result: dict[str, Any] = {"shape": name_of_shape, "rows": rows, "in": in_f, "out": out_f,
                               "methods": {}}
     steps: dict[str, Callable[[], None]] = {}
+    call_s: dict[str, float] = {}
     impls: dict[str, Impl] = {}
     for name in methods:
         entry: dict[str, Any] = {"skipped": None, "exactness": {}}
@@ -426,18 +427,22 @@ def run_shape(shape: tuple[int, int, int], methods: list[str], args: argparse.Na
                 f"{_e(ex.get('grad_x_fp64'))}")
         impls[name] = impl
         steps[name] = _step(impl, xin, g)
+        t0 = time.perf_counter()
+        steps[name]()  # one more call, compiled already: sorts it into a timing group
+        call_s[name] = time.perf_counter() - t0
     log(f"   timing forward+backward: {len(steps)} methods")
-    stats = H.interleaved(steps, reps=args.reps, warmup=args.warmup,
-                          min_sample_s=args.min_sample_ms / 1e3,
-                          max_total_s=args.max_seconds_per_shape, log=log)
+    stats, floor_for = H.interleaved_groups(
+        steps, ALL_METHODS[0], call_s, reps=args.reps, warmup=args.warmup,
+        min_sample_s=args.min_sample_ms / 1e3, max_total_s=args.max_seconds_per_shape,
+        log=log)
     for name, st in stats.items():
         result["methods"][name]["stats"] = st
+        result["methods"][name]["ratio"] = H.paired_ratio(st, floor_for.get(name))
         if not args.no_memory:
             result["methods"][name]["peak_bytes"] = H.peak_memory_bytes(steps[name])
     floor = result["methods"].get(ALL_METHODS[0], {})
     for entry in result["methods"].values():
-        st = entry.get("stats")
-        entry["ratio"] = H.paired_ratio(st, floor.get("stats"))
+        entry.setdefault("ratio", None)
         peak, fpeak = entry.get("peak_bytes"), floor.get("peak_bytes")
         entry["memory_ratio"] = peak / fpeak if peak is not None and fpeak else None
     return result
@@ -461,27 +466,28 @@ def evaluate_goals(shapes: list[dict[str, Any]]) -> list[dict[str, Any]]:
     def get(res: dict[str, Any], method: str, key: str) -> Any:
         return res["methods"].get(method, {}).get(key)
 
-    def fastest(res: dict[str, Any], prefix: str) -> H.Stats | None:
-        timed = [e["stats"] for m, e in res["methods"].items()
-                 if m.startswith(prefix) and e.get("stats") is not None]
-        return min(timed, key=lambda st: st.median, default=None)
+    def fastest(res: dict[str, Any], prefix: str) -> dict[str, Any] | None:
+        """The entry of the variant with the lowest paired ratio to the floor."""
+        timed = [e for m, e in res["methods"].items()
+                 if m.startswith(prefix) and e.get("ratio") is not None]
+        return min(timed, key=lambda e: e["ratio"], default=None)
 
     for res in shapes:
         shp = res["shape"]
         best = fastest(res, "graphkan KANLinear")
-        eager = get(res, "graphkan KANLinear", "stats")
-        floor = get(res, ALL_METHODS[0], "stats")
         if res["in"] == 2:
             add("input layer fwd+bwd <= 1.5 ms (best graphkan)", shp,
-                best.median * 1e3 if best else None, 1.5)
+                best["stats"].median * 1e3 if best else None, 1.5)
             continue
-        add("fwd+bwd <= 1.2x floor (best graphkan)", shp, H.paired_ratio(best, floor), 1.2)
-        add("eager fwd+bwd <= 2x floor", shp, H.paired_ratio(eager, floor), 2.0)
+        add("fwd+bwd <= 1.2x floor (best graphkan)", shp, best["ratio"] if best else None,
+            1.2)
+        add("eager fwd+bwd <= 2x floor", shp, get(res, "graphkan KANLinear", "ratio"), 2.0)
         add("peak memory <= 1.3x floor's (eager)", shp,
             get(res, "graphkan KANLinear", "memory_ratio"), 1.3)
         for peer in ("flashkan", "inkan"):
+            other = fastest(res, peer)
             add(f"faster than {peer} (best graphkan / best {peer})", shp,
-                H.paired_ratio(best, fastest(res, peer)), 1.0)
+                best["ratio"] / other["ratio"] if best and other else None, 1.0)
         for key in ("y_fp32", "grad_x_fp32"):
             ex = res["methods"].get("graphkan KANLinear", {}).get("exactness", {})
             if key in ex:

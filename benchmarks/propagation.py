@@ -345,6 +345,7 @@ def run_case(case: Case, methods: list[str], args: argparse.Namespace,
     }
     for mode in args.modes:
         fns: dict[str, Callable[[], Any]] = {}
+        call_s: dict[str, float] = {}
         for name in methods:
             entry = result["methods"].setdefault(
                 name, {"skipped": {}, "rel_err": {}, "stats": {}, "single_call_s": {}})
@@ -378,20 +379,24 @@ def run_case(case: Case, methods: list[str], args: argparse.Namespace,
                 log(f"   skip {name} [{mode}]: {entry['skipped'][mode]}")
                 continue
             fns[name] = _step(fn, x, g, mode)
+            t0 = time.perf_counter()
+            fns[name]()  # one more call, compiled already: sorts it into a timing group
+            call_s[name] = time.perf_counter() - t0
         log(f"   timing {MODES[mode]}: {len(fns)} methods")
-        stats = H.interleaved(fns, reps=args.reps, warmup=args.warmup,
-                              min_sample_s=args.min_sample_ms / 1e3,
-                              max_total_s=args.max_seconds_per_case, log=log)
+        ref = "dense P (precomputed)" if case.kind == "skeleton" else "torch.sparse CSR x2"
+        stats, ref_for = H.interleaved_groups(
+            fns, ref, call_s, reps=args.reps, warmup=args.warmup,
+            min_sample_s=args.min_sample_ms / 1e3, max_total_s=args.max_seconds_per_case,
+            log=log)
         for name, st in stats.items():
-            result["methods"][name]["stats"][mode] = st
+            entry = result["methods"][name]
+            entry["stats"][mode] = st
+            entry.setdefault("ratio", {})[mode] = H.paired_ratio(st, ref_for.get(name))
         fns.clear()
-    ref = "dense P (precomputed)" if case.kind == "skeleton" else "torch.sparse CSR x2"
-    result["reference"] = ref
+    result["reference"] = ("dense P (precomputed)" if case.kind == "skeleton"
+                           else "torch.sparse CSR x2")
     for entry in result["methods"].values():
-        entry["ratio"] = {}
-        for mode in args.modes:
-            base = result["methods"].get(ref, {}).get("stats", {}).get(mode)
-            entry["ratio"][mode] = H.paired_ratio(entry["stats"].get(mode), base)
+        entry.setdefault("ratio", {})
     return result
 
 
@@ -411,14 +416,21 @@ def _step(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, g: torch.
 
 
 # ----------------------------------------------------------------------------- goals
-def _stats(case: dict[str, Any], method: str, mode: str) -> H.Stats | None:
-    return case["methods"].get(method, {}).get("stats", {}).get(mode)
+def _ratio(case: dict[str, Any], method: str, mode: str) -> float | None:
+    return case["methods"].get(method, {}).get("ratio", {}).get(mode)
+
+
+def _relative(case: dict[str, Any], a: str, b: str, mode: str) -> float | None:
+    """Time of ``a`` over ``b``, through their paired ratios to the same reference."""
+    ra, rb = _ratio(case, a, mode), _ratio(case, b, mode)
+    return ra / rb if ra is not None and rb else None
 
 
 def evaluate_goals(cases: list[dict[str, Any]], modes: list[str]) -> list[dict[str, Any]]:
     """Issue 3's propagation goals, checked at every case where both sides were timed.
 
-    Every value is a paired ratio (see :func:`_harness.paired_ratio`).
+    Values are paired ratios to the reference (see :func:`_harness.paired_ratio`), or
+    quotients of two of them.
     """
     goals = []
 
@@ -430,18 +442,17 @@ def evaluate_goals(cases: list[dict[str, Any]], modes: list[str]) -> list[dict[s
 
     for case in cases:
         for mode in modes:
-            auto = _stats(case, "graphkan auto", mode)
+            auto = "graphkan auto"
             if case["kind"] == "skeleton":
-                add("auto <= 1.1x dense precomputed P", case, mode,
-                    H.paired_ratio(auto, _stats(case, "dense P (precomputed)", mode)), 1.1, "le")
+                add("auto <= 1.1x dense precomputed P", case, mode, _ratio(case, auto, mode),
+                    1.1, "le")
                 add("auto >= 10x faster than PyG gather/scatter", case, mode,
-                    H.paired_ratio(_stats(case, "PyG gather/scatter", mode), auto), 10.0, "ge")
+                    _relative(case, "PyG gather/scatter", auto, mode), 10.0, "ge")
             else:
                 add("auto <= 1.2x two torch.sparse CSR products", case, mode,
-                    H.paired_ratio(auto, _stats(case, "torch.sparse CSR x2", mode)), 1.2, "le")
+                    _ratio(case, auto, mode), 1.2, "le")
             # Against the faster of the two forced paths, i.e. the larger of the two ratios.
-            ratios = [H.paired_ratio(auto, _stats(case, f"graphkan {p}", mode))
-                      for p in ("dense", "sparse")]
+            ratios = [_relative(case, auto, f"graphkan {p}", mode) for p in ("dense", "sparse")]
             ratios = [r for r in ratios if r is not None]
             add("auto <= 1.1x the better graphkan path", case, mode,
                 max(ratios) if ratios else None, 1.1, "le")
