@@ -117,3 +117,13 @@ def test_bad_inputs():
         GraphKANConv(3, 2, spline_order=-1)
     with pytest.raises(ValueError, match="num_edges"):
         GraphKANConv(3, 2, learnable_modulation=True, num_edges=-3)
+
+
+def test_modulation_gradient_survives_a_no_grad_call():
+    """A validation pass under no_grad must not leave a gradient-less operator behind."""
+    conv = GraphKANConv(3, 4, learnable_modulation=True, num_edges=10)
+    x, edge_index = torch.randn(2, 6, 3), path_graph(6)
+    with torch.no_grad():
+        conv(x, edge_index)
+    conv(x, edge_index).pow(2).sum().backward()
+    assert conv.modulation.grad is not None and conv.modulation.grad.abs().sum() > 0

@@ -262,8 +262,12 @@ class SpectralModulation(MessagePassing):
     ) -> tuple[str, object]:
         """``(method, operator)``: dense P, CSR Â, or the normalised edge list."""
         compiling = torch.compiler.is_compiling()
+        # Learnable edge weights make the operator part of the autograd graph: rebuild it
+        # on every call. This is decided by the inputs, not by the result, so a call under
+        # no_grad (validation, say) cannot leave a gradient-less operator for training.
+        learnable = any(t is not None and t.requires_grad for t in (edge_weight, edge_modulation))
         key = None
-        if not compiling:
+        if not compiling and not learnable:
             memo = self._memo
             if self.cached and memo is not None:
                 return memo[1]
@@ -304,8 +308,7 @@ class SpectralModulation(MessagePassing):
         else:
             op = graph
         result = (method, op)
-        # A graph that carries gradients must be rebuilt every call (autograd history).
-        if not compiling and not graph.weight.requires_grad:
+        if key is not None:
             self._memo = (key, result)
         return result
 
