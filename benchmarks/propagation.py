@@ -255,13 +255,20 @@ class _SpMMCachedTranspose(torch.autograd.Function):
         return None, None, torch.sparse.mm(ctx.adj_t, grad)
 
 
-def _dense_reason(n: int) -> str:
-    return (f"over the memory budget: a dense N x N matrix is {n * n * 4 / GIB:.1f} GiB, "
+def _check_dense(n: int, act: int, budget_bytes: float, max_nodes: int) -> None:
+    """Skip dense methods whose N x N matrices exceed the budget or whose Â² is too dear."""
+    if 3 * n * n * 4 + 4 * act > budget_bytes:
+        raise SkipMethodError(
+            f"over the memory budget: a dense N x N matrix is {n * n * 4 / GIB:.1f} GiB, "
             "and building P holds three")
+    if n > max_nodes:
+        raise SkipMethodError(
+            f"N = {n} > --dense-max-nodes {max_nodes}: building P densely takes N^3 = "
+            f"{n**3:.1e} multiply-adds (seconds to minutes), far slower than sparse")
 
 
-def make_method(name: str, case: Case, s: float, budget_bytes: float, mode: str
-                ) -> Callable[[torch.Tensor], torch.Tensor]:
+def make_method(name: str, case: Case, s: float, budget_bytes: float, mode: str,
+                dense_max_nodes: int = 4096) -> Callable[[torch.Tensor], torch.Tensor]:
     """Build one method for one case; raises SkipMethodError with a reason when it cannot run.
 
     Returns:
@@ -276,13 +283,12 @@ def make_method(name: str, case: Case, s: float, budget_bytes: float, mode: str
         except ImportError as exc:
             raise SkipMethodError(f"graphkan not importable ({exc})") from exc
         method = name.split()[1]
-        if method == "dense" and 3 * n * n * 4 + 4 * act > budget_bytes:
-            raise SkipMethodError(_dense_reason(n))
+        if method == "dense":
+            _check_dense(n, act, budget_bytes, dense_max_nodes)
         module = SpectralModulation(s=s, cached=True, method=method)
         return lambda x: module(x, edge_index)
     if name == "dense P (precomputed)":
-        if 3 * n * n * 4 + 4 * act > budget_bytes:
-            raise SkipMethodError(_dense_reason(n))
+        _check_dense(n, act, budget_bytes, dense_max_nodes)
         a = torch.zeros(n, n)
         a.index_put_((edge_index[1], edge_index[0]), edge_norm(edge_index, n), accumulate=True)
         p = (1 - s) * a + s * (a @ a)
@@ -350,7 +356,7 @@ def run_case(case: Case, methods: list[str], args: argparse.Namespace,
             entry = result["methods"].setdefault(
                 name, {"skipped": {}, "rel_err": {}, "stats": {}, "single_call_s": {}})
             try:
-                fn = make_method(name, case, args.s, budget, mode)
+                fn = make_method(name, case, args.s, budget, mode, args.dense_max_nodes)
                 t0 = time.perf_counter()
                 if mode == "fwd":
                     with torch.no_grad():
@@ -581,6 +587,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-call-s", type=float, default=5.0,
                    help="do not time an (uncompiled) method whose checked call took longer; "
                         "its single-call time is reported instead")
+    p.add_argument("--dense-max-nodes", type=int, default=4096,
+                   help="skip the dense methods on graphs with more nodes (their N^3 build)")
     p.add_argument("--memory-budget-gib", type=float, default=8.0,
                    help="skip methods whose estimated memory exceeds this")
     p.add_argument("--s", type=float, default=0.2, help="two-hop weight s of P")
