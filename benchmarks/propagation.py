@@ -584,7 +584,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-seconds-per-case", type=float, default=None,
                    help="lower the repetitions so each (size, mode) is timed in about this "
                         "long (default 12, quick 3)")
-    p.add_argument("--max-call-s", type=float, default=5.0,
+    p.add_argument("--max-call-s", type=float, default=12.0,
                    help="do not time an (uncompiled) method whose checked call took longer; "
                         "its single-call time is reported instead")
     p.add_argument("--dense-max-nodes", type=int, default=4096,
