@@ -434,6 +434,7 @@ def plot_loglog(
     ylabel: str,
     suptitle: str,
     xticklabels: dict[float, str] | None = None,
+    references: Sequence[str] = (),
 ) -> None:
     """Save a row of log-log panels, one line per method.
 
@@ -444,6 +445,7 @@ def plot_loglog(
         ylabel: Y-axis label.
         suptitle: Figure title.
         xticklabels: Optional x position -> label for the ticks.
+        references: Methods drawn in black (the references of the ratios).
     """
     import matplotlib
 
@@ -452,13 +454,19 @@ def plot_loglog(
 
     fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 5.0), squeeze=False)
     markers = "os^vD<>pPX*h"
+    palette = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+               "#7f7f7f", "#bcbd22", "#17becf", "#393b79", "#e7969c"]
     for ax, (title, series) in zip(axes[0], panels, strict=True):
         for i, (method, points) in enumerate(series.items()):
             pts = sorted(p for p in points if p[1] is not None and p[1] > 0)
             if not pts:
                 continue
+            # graphkan drawn thick, the reference/floor black; compiled methods dashed.
+            color = "black" if method in references else palette[i % len(palette)]
             ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=markers[i % len(markers)],
-                    label=method, linestyle="--" if "compile" in method else "-")
+                    label=method, color=color,
+                    linewidth=2.6 if method.startswith("graphkan") else 1.3,
+                    linestyle="--" if "compile" in method else "-")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_title(title)

@@ -583,7 +583,8 @@ def plot(payload: dict[str, Any], path: Path) -> None:
         H.plot_loglog(path, [("forward+backward", series)], "rows × in_features",
                       "median time (ms)",
                       f"KAN layers, grid {GRID_SIZE}, order {ORDER} ({payload['env']['cpu']}, "
-                      f"{payload['env']['torch_threads']} thread(s))", ticks)
+                      f"{payload['env']['torch_threads']} thread(s))", ticks,
+                      references=[ALL_METHODS[0]])
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -549,7 +549,8 @@ def plot(payload: dict[str, Any], path: Path) -> None:
     if panels:
         H.plot_loglog(path, panels, "nodes in the batch / graph", "median time (ms)",
                       "P @ x, P = (1-s)Â + sÂ²  (" + payload["env"]["cpu"] + f", "
-                      f"{payload['env']['torch_threads']} thread(s))")
+                      f"{payload['env']['torch_threads']} thread(s))",
+                      references=["dense P (precomputed)", "torch.sparse CSR x2"])
 
 
 def build_parser() -> argparse.ArgumentParser:
