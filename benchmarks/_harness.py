@@ -452,16 +452,23 @@ def plot_loglog(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 5.0), squeeze=False)
+    ncols = 2 if len(panels) > 2 else len(panels)
+    nrows = math.ceil(len(panels) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(6.5 * ncols, 4.8 * nrows), squeeze=False)
     markers = "os^vD<>pPX*h"
     palette = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
                "#7f7f7f", "#bcbd22", "#17becf", "#393b79", "#e7969c"]
-    for ax, (title, series) in zip(axes[0], panels, strict=True):
-        for i, (method, points) in enumerate(series.items()):
+    # One colour and marker per method across all panels.
+    everyone = list(dict.fromkeys(m for _, series in panels for m in series))
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax, (title, series) in zip(axes.flat, panels, strict=False):
+        for method, points in series.items():
+            i = everyone.index(method)
             pts = sorted(p for p in points if p[1] is not None and p[1] > 0)
             if not pts:
                 continue
-            # graphkan drawn thick, the reference/floor black; compiled methods dashed.
+            # graphkan drawn thick, the references black; compiled methods dashed.
             color = "black" if method in references else palette[i % len(palette)]
             ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=markers[i % len(markers)],
                     label=method, color=color,
