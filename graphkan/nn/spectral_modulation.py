@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 import warnings
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -16,8 +16,8 @@ _METHODS = ("auto", "dense", "sparse", "message_passing")
 
 # The automatic choice (see the class docstring); calibrated by benchmarks/propagation.py.
 DENSE_MAX_NODES = 4096
-DENSE_ALWAYS_NODES = 128
-DENSE_DENSITY_FACTOR = 6.0
+DENSE_ALWAYS_NODES = 64
+DENSE_DENSITY_FACTOR = 10.0
 
 
 class _Graph(NamedTuple):
@@ -27,6 +27,29 @@ class _Graph(NamedTuple):
     col: Tensor
     weight: Tensor
     num_nodes: int
+
+
+def _csr(row: Tensor, col: Tensor, graph: _Graph) -> Tensor:
+    """The matrix with ``weight`` at ``(row, col)`` (duplicates summed), in CSR form."""
+    n = graph.num_nodes
+    with warnings.catch_warnings():  # torch's "CSR support is in beta" notice
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support")
+        indices = torch.stack([row, col])
+        coo = torch.sparse_coo_tensor(indices, graph.weight, (n, n), check_invariants=False)
+        return coo.coalesce().to_sparse_csr()
+
+
+class _SparseProduct(torch.autograd.Function):
+    """``A @ x`` for a constant CSR ``A``, with backward ``A^T @ grad`` from a kept ``A^T``."""
+
+    @staticmethod
+    def forward(ctx: Any, adj: Tensor, adj_t: Tensor, x: Tensor) -> Tensor:  # type: ignore[override]
+        ctx.adj_t = adj_t
+        return torch.sparse.mm(adj, x)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[None, None, Tensor]:
+        return None, None, torch.sparse.mm(ctx.adj_t, grad)
 
 
 def _same_key(old: tuple, new: tuple) -> bool:
@@ -71,9 +94,11 @@ class SpectralModulation(MessagePassing):
       :math:`\hat{\mathbf{A}}^2` is never formed; memory :math:`O(NF + E)`.
     - ``"message_passing"``: two rounds of PyG gather/scatter message passing (the
       reference; it materialises an :math:`E \times F` message tensor).
-    - ``"auto"`` (default): dense when :math:`N \le 128`, or when :math:`N \le 4096` and
-      :math:`N^2 \le 6 \cdot \text{nnz}(\hat{\mathbf{A}})`; sparse otherwise. Edge
-      weights that need gradients use dense (small graphs) or message passing.
+    - ``"auto"`` (default): dense when :math:`N \le 64`, or when :math:`N \le 4096` and
+      :math:`N^2 \le 10 \cdot \text{nnz}(\hat{\mathbf{A}})` (where one dense product
+      costs about as much as two sparse ones: measured by
+      ``benchmarks/propagation.py``, see ``docs/benchmarks.md``); sparse otherwise.
+      Edge weights that need gradients use dense (small graphs) or message passing.
 
     The normalised operator is memoised between calls as long as the graph tensors are
     the same objects, unmodified (their version counters are checked), with the same
@@ -299,12 +324,9 @@ class SpectralModulation(MessagePassing):
                     "method='sparse' does not differentiate edge weights; use 'dense' or "
                     "'message_passing' for edge weights that require gradients"
                 )
-            n = graph.num_nodes
-            indices = torch.stack([graph.col, graph.row])
-            with warnings.catch_warnings():  # torch's "CSR support is in beta" notice
-                warnings.filterwarnings("ignore", message="Sparse CSR tensor support")
-                coo = torch.sparse_coo_tensor(indices, graph.weight, (n, n), check_invariants=False)
-                op = coo.coalesce().to_sparse_csr()
+            # Â and Â^T in CSR, both built once: torch's own backward of a CSR product
+            # transposes the matrix on every call, which costs more than the product.
+            op = (_csr(graph.col, graph.row, graph), _csr(graph.row, graph.col, graph))
         else:
             op = graph
         result = (method, op)
@@ -336,13 +358,14 @@ class SpectralModulation(MessagePassing):
         mixed = torch.lerp(x, first, self.s)
         return self.propagate(edges, x=mixed, edge_weight=graph.weight)
 
-    def _sparse_apply(self, adj: Tensor, x: Tensor) -> Tensor:
+    def _sparse_apply(self, adj: tuple[Tensor, Tensor], x: Tensor) -> Tensor:
         if x.dim() == 3:  # [B, N, F] -> [N, B*F]: one sparse product for the whole batch
             b, n, f = x.shape
             flat = x.transpose(0, 1).reshape(n, b * f)
             return self._sparse_apply(adj, flat).reshape(n, b, f).transpose(0, 1)
         # Right to left: A((1 - s) x + s A x), two products, A^2 never formed.
-        return torch.sparse.mm(adj, torch.lerp(x, torch.sparse.mm(adj, x), self.s))
+        first = _SparseProduct.apply(adj[0], adj[1], x)
+        return _SparseProduct.apply(adj[0], adj[1], torch.lerp(x, first, self.s))
 
     def message(self, x_j: Tensor, edge_weight: Tensor) -> Tensor:
         return edge_weight.view(-1, 1) * x_j
