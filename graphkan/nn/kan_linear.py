@@ -29,10 +29,13 @@ class KANLinear(torch.nn.Module):
 
     with :math:`b` the base activation (SiLU by default), :math:`B_i` the
     :math:`G + k` B-splines of order :math:`k` on the feature's knot grid, :math:`c`
-    the spline coefficients and :math:`w^{s}` a per-edge spline scaler. The forward pass
-    is two matrix products, :math:`b(x) W_b^\top` and :math:`B(x) (w^s c)^\top`; the
-    basis is built by an exact local Cox--de Boor scheme and recomputed in the backward
-    pass, so only :math:`x` is kept for it.
+    the spline coefficients and :math:`w^{s}` a per-edge spline scaler. With the SiLU
+    base, the forward pass is one matrix product of the feature block
+    :math:`[b(x), B_0(x), \dots, B_{G+k-1}(x)]` with :math:`[W_b \mid w^s c]`, the same
+    product as ``nn.Linear((G + k + 1) * in, out)``; other base activations add a second,
+    small product. The basis comes from an exact local Cox--de Boor scheme (fused C++
+    kernels, built on first use, or torch operations, see :mod:`graphkan._kernels`) and
+    is rebuilt in the backward pass, so only :math:`x` is kept for it.
 
     Parameters (the layout of efficient-kan and its descendants): ``base_weight``
     :math:`(out, in)`, ``spline_weight`` :math:`c` :math:`(out, in, G + k)`,
