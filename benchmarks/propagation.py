@@ -286,7 +286,12 @@ def make_method(name: str, case: Case, s: float, budget_bytes: float, mode: str,
         if method == "dense":
             _check_dense(n, act, budget_bytes, dense_max_nodes)
         module = SpectralModulation(s=s, cached=True, method=method)
-        return lambda x: module(x, edge_index)
+
+        def graphkan_fn(x: torch.Tensor) -> torch.Tensor:
+            return module(x, edge_index)
+
+        graphkan_fn.module = module  # type: ignore[attr-defined]  # to report auto's choice
+        return graphkan_fn
     if name == "dense P (precomputed)":
         _check_dense(n, act, budget_bytes, dense_max_nodes)
         a = torch.zeros(n, n)
@@ -366,6 +371,8 @@ def run_case(case: Case, methods: list[str], args: argparse.Namespace,
                     fn(xr).backward(g)
                     err = H.max_rel_err(xr.grad, gx_ref)
                 entry["single_call_s"][mode] = once = time.perf_counter() - t0
+                if name == "graphkan auto":
+                    entry.setdefault("auto_choice", {})[mode] = _auto_choice(fn)
             except SkipMethodError as exc:
                 entry["skipped"][mode] = str(exc)
                 log(f"   skip {name} [{mode}]: {exc}")
@@ -404,6 +411,15 @@ def run_case(case: Case, methods: list[str], args: argparse.Namespace,
     for entry in result["methods"].values():
         entry.setdefault("ratio", {})
     return result
+
+
+def _auto_choice(fn: Callable[[torch.Tensor], torch.Tensor]) -> str | None:
+    """The path SpectralModulation(method="auto") took, read from its memo (best effort)."""
+    memo = getattr(getattr(fn, "module", None), "_memo", None)
+    try:
+        return str(memo[1][0])  # (key, (method, operator)) in graphkan 0.1
+    except (TypeError, IndexError, KeyError):
+        return None
 
 
 def _step(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, g: torch.Tensor,
@@ -496,7 +512,7 @@ def render_markdown(payload: dict[str, Any]) -> str:
         out += [H.markdown_table(["method"] + [c["short"] for c in cases], rows), ""]
     out += ["## Goals of issue 3", ""]
     rows = [[g["goal"], g["case"], MODES[g["mode"]],
-             "—" if g["value"] is None else f"{g['value']:.2f}",
+             "—" if g["value"] is None else f"{g['value']:.3f}",
              {True: "met", False: "**not met**", None: "not measured"}[g["met"]]]
             for g in payload["goals"]]
     out += [H.markdown_table(["goal", "size", "mode", "value", "status"], rows), ""]
@@ -508,7 +524,8 @@ def render_markdown(payload: dict[str, Any]) -> str:
             entry = case["methods"].get(name)
             if entry is None:
                 continue
-            row = [name]
+            choice = sorted({c for c in entry.get("auto_choice", {}).values() if c})
+            row = [name + (f" (chose {'/'.join(choice)})" if choice else "")]
             for mode in modes:
                 st = entry["stats"].get(mode)
                 if st is None:

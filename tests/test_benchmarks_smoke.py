@@ -70,6 +70,9 @@ def test_propagation_tiny_all_paths_agree(tmp_path: Path) -> None:
             for mode in ("fwd", "fwdbwd"):
                 assert entry["rel_err"][mode] <= propagation.REL_TOL, (case["name"], name)
                 assert entry["stats"][mode].median > 0
+        auto = case["methods"]["graphkan auto"]
+        if not auto["skipped"]:
+            assert set(auto["auto_choice"].values()) <= {"dense", "sparse"}
         ref = case["methods"][case["reference"]]
         assert ref["ratio"] == {"fwd": 1.0, "fwdbwd": 1.0}
     assert "## Goals of issue 3" in (tmp_path / "propagation.md").read_text()
