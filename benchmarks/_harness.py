@@ -23,6 +23,7 @@ import json
 import math
 import os
 import platform
+import shlex
 import statistics
 import subprocess
 import sys
@@ -105,7 +106,7 @@ def env_info(threads: int, packages: Sequence[str], argv: Sequence[str]) -> dict
     """
     return {
         "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
-        "command": " ".join(["python", *argv]),
+        "command": shlex.join(["python", *argv]),
         "python": platform.python_version(),
         "platform": platform.platform(),
         "cpu": cpu_model(),

@@ -415,21 +415,23 @@ def run_shape(shape: tuple[int, int, int], methods: list[str], args: argparse.Na
             entry["skipped"] = f"error: {type(exc).__name__}: {exc}"
             log(f"   ERROR {name}: {type(exc).__name__}: {exc}")
             continue
-        if name not in COMPILED and entry["first_call_s"] > args.max_call_s:
-            entry["skipped"] = (f"too slow: one call took {entry['first_call_s']:.1f} s > "
-                                f"--max-call-s {args.max_call_s:g}")
-            log(f"   skip {name}: {entry['skipped']}")
-            continue
         ex = entry["exactness"]
         if ex:
             log(f"   {name}: rel. err y {ex['y_fp32']:.1e} (fp32) "
                 f"{_e(ex.get('y_fp64'))} (fp64), dx {ex['grad_x_fp32']:.1e} / "
                 f"{_e(ex.get('grad_x_fp64'))}")
-        impls[name] = impl
-        steps[name] = _step(impl, xin, g)
+        step = _step(impl, xin, g)
         t0 = time.perf_counter()
-        steps[name]()  # one more call, compiled already: sorts it into a timing group
-        call_s[name] = time.perf_counter() - t0
+        step()  # a second call (compiled, kernels built): too slow to time? which group?
+        entry["second_call_s"] = once = time.perf_counter() - t0
+        if once > args.max_call_s:
+            entry["skipped"] = (f"too slow: one call took {once:.1f} s > "
+                                f"--max-call-s {args.max_call_s:g}")
+            log(f"   skip {name}: {entry['skipped']}")
+            continue
+        impls[name] = impl
+        steps[name] = step
+        call_s[name] = once
     log(f"   timing forward+backward: {len(steps)} methods")
     stats, floor_for = H.interleaved_groups(
         steps, ALL_METHODS[0], call_s, reps=args.reps, warmup=args.warmup,
@@ -516,7 +518,7 @@ def render_markdown(payload: dict[str, Any]) -> str:
             if st:
                 row.append(f"{H.fmt_ms(st.median)} ({H.fmt_ratio(entry['ratio'])})")
             elif str(entry.get("skipped")).startswith("too slow"):
-                row.append(f"≈{H.fmt_ms(entry['first_call_s'])} (1 call)")
+                row.append(f"≈{H.fmt_ms(entry['second_call_s'])} (1 call)")
             else:
                 row.append("—")
         rows.append(row)
@@ -616,8 +618,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lower the repetitions so each shape is timed in about this long "
                         "(default 40, quick 8)")
     p.add_argument("--max-call-s", type=float, default=4.0,
-                   help="do not time an (uncompiled) method whose first call took longer; "
-                        "its single-call time is reported instead")
+                   help="do not time a method whose second call (compiled, kernels built) "
+                        "took longer; that call's time is reported instead")
     p.add_argument("--memory-budget-gib", type=float, default=4.0,
                    help="skip methods whose estimated memory exceeds this")
     p.add_argument("--no-memory", action="store_true", help="do not measure peak memory")

@@ -370,7 +370,7 @@ def run_case(case: Case, methods: list[str], args: argparse.Namespace,
                     xr = x.detach().requires_grad_(True)
                     fn(xr).backward(g)
                     err = H.max_rel_err(xr.grad, gx_ref)
-                entry["single_call_s"][mode] = once = time.perf_counter() - t0
+                entry.setdefault("first_call_s", {})[mode] = time.perf_counter() - t0
                 if name == "graphkan auto":
                     entry.setdefault("auto_choice", {})[mode] = _auto_choice(fn)
             except SkipMethodError as exc:
@@ -386,15 +386,17 @@ def run_case(case: Case, methods: list[str], args: argparse.Namespace,
                 entry["skipped"][mode] = f"numerics: rel. error {err:.2e} > {REL_TOL:g}"
                 log(f"   NUMERICS {name} [{mode}]: rel. error {err:.2e}")
                 continue
-            if "compiled" not in name and once > args.max_call_s:
+            step = _step(fn, x, g, mode)
+            t0 = time.perf_counter()
+            step()  # a second call: caches built and code compiled by the first
+            once = entry["single_call_s"][mode] = time.perf_counter() - t0
+            if once > args.max_call_s:
                 entry["skipped"][mode] = (f"too slow: one call took {once:.1f} s > "
                                           f"--max-call-s {args.max_call_s:g}")
                 log(f"   skip {name} [{mode}]: {entry['skipped'][mode]}")
                 continue
-            fns[name] = _step(fn, x, g, mode)
-            t0 = time.perf_counter()
-            fns[name]()  # one more call, compiled already: sorts it into a timing group
-            call_s[name] = time.perf_counter() - t0
+            fns[name] = step
+            call_s[name] = once  # sorts it into a timing group
         log(f"   timing {MODES[mode]}: {len(fns)} methods")
         ref = "dense P (precomputed)" if case.kind == "skeleton" else "torch.sparse CSR x2"
         stats, ref_for = H.interleaved_groups(
@@ -603,8 +605,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lower the repetitions so each (size, mode) is timed in about this "
                         "long (default 12, quick 3)")
     p.add_argument("--max-call-s", type=float, default=12.0,
-                   help="do not time an (uncompiled) method whose checked call took longer; "
-                        "its single-call time is reported instead")
+                   help="do not time a method whose second call (caches built, code "
+                        "compiled) took longer; that call's time is reported instead")
     p.add_argument("--dense-max-nodes", type=int, default=4096,
                    help="skip the dense methods on graphs with more nodes (their N^3 build)")
     p.add_argument("--memory-budget-gib", type=float, default=8.0,
