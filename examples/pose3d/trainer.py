@@ -249,13 +249,6 @@ def train(
     edge_index = skeleton.edge_index()
     log(describe_parameter_counts(config, edge_index))
     model = build_model(config, edge_index)
-    # Validation runs on a separate copy of the model: graphkan's SpectralModulation memoises
-    # its operator by the edge-modulation tensor's version, so an operator computed under
-    # no_grad would otherwise be reused by the next training step (no gradient reaches the
-    # modulation there, and a resumed run would differ from an uninterrupted one).
-    rng = torch.get_rng_state()
-    eval_model = build_model(config, edge_index)
-    torch.set_rng_state(rng)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, amsgrad=True)
     scheduler = torch.optim.lr_scheduler.StepLR(
         optimizer, step_size=config.lr_decay_every, gamma=config.lr_decay
@@ -317,10 +310,7 @@ def train(
         scheduler.step()
 
         t1 = time.perf_counter()
-        eval_model.load_state_dict(model.state_dict())
-        pred = predict(
-            eval_model, val_set.inputs, skeleton, config.flip_test, config.eval_batch_size
-        )
+        pred = predict(model, val_set.inputs, skeleton, config.flip_test, config.eval_batch_size)
         metrics = evaluate_poses(pred, val_set.targets, val_set.actions)
         val_time = time.perf_counter() - t1
         improved = metrics["mpjpe"] < best_val
