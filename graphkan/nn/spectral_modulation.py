@@ -270,6 +270,10 @@ class SpectralModulation(MessagePassing):
         adj = graph.weight.new_zeros(n, n)
         return adj.index_put((graph.col, graph.row), graph.weight, accumulate=True)
 
+    def _dense_propagation(self, graph: _Graph) -> Tensor:
+        adj = self._dense_adjacency(graph)
+        return (1.0 - self.s) * adj + self.s * (adj @ adj)
+
     def propagation_matrix(
         self,
         x: Tensor,
@@ -278,9 +282,9 @@ class SpectralModulation(MessagePassing):
         edge_modulation: Tensor | None = None,
     ) -> Tensor:
         r"""The dense :math:`N \times N` matrix :math:`\mathbf{P}` (for inspection and tests)."""
-        graph = self.normalized_graph(x, edge_index, edge_weight, edge_modulation)
-        adj = self._dense_adjacency(graph)
-        return (1.0 - self.s) * adj + self.s * (adj @ adj)
+        return self._dense_propagation(
+            self.normalized_graph(x, edge_index, edge_weight, edge_modulation)
+        )
 
     def _operator(
         self, x: Tensor, edge_index, edge_weight: Tensor | None, edge_modulation: Tensor | None
@@ -316,8 +320,7 @@ class SpectralModulation(MessagePassing):
         graph = self.normalized_graph(x, edge_index, edge_weight, edge_modulation)
         method = self._choose(graph)
         if method == "dense":
-            adj = self._dense_adjacency(graph)
-            op: object = (1.0 - self.s) * adj + self.s * (adj @ adj)
+            op: object = self._dense_propagation(graph)
         elif method == "sparse":
             if graph.weight.requires_grad:
                 raise ValueError(
