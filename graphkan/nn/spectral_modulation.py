@@ -16,7 +16,7 @@ _METHODS = ("auto", "dense", "sparse", "message_passing")
 
 # The automatic choice (see the class docstring); calibrated by benchmarks/propagation.py.
 DENSE_MAX_NODES = 4096
-DENSE_ALWAYS_NODES = 64
+DENSE_ALWAYS_NODES = 256
 DENSE_DENSITY_FACTOR = 10.0
 
 
@@ -94,7 +94,7 @@ class SpectralModulation(MessagePassing):
       :math:`\hat{\mathbf{A}}^2` is never formed; memory :math:`O(NF + E)`.
     - ``"message_passing"``: two rounds of PyG gather/scatter message passing (the
       reference; it materialises an :math:`E \times F` message tensor).
-    - ``"auto"`` (default): dense when :math:`N \le 64`, or when :math:`N \le 4096` and
+    - ``"auto"`` (default): dense when :math:`N \le 256`, or when :math:`N \le 4096` and
       :math:`N^2 \le 10 \cdot \text{nnz}(\hat{\mathbf{A}})` (where one dense product
       costs about as much as two sparse ones: measured by
       ``benchmarks/propagation.py``, see ``docs/benchmarks.md``); sparse otherwise.
