@@ -66,43 +66,86 @@ def features_grad_x(
     return grad[..., 0] * _silu_grad(x) + torch.linalg.vecdot(grad[..., 1:], deriv)
 
 
+def _packed_weight(
+    base_weight: Tensor | None, spline_weight: Tensor, spline_scaler: Tensor | None
+) -> Tensor:
+    """``[w_b | w_s c]`` as ``(out, in * width)``, the layout of the feature block."""
+    weight = spline_weight if spline_scaler is None else spline_weight * spline_scaler[..., None]
+    if base_weight is not None:
+        weight = torch.cat([base_weight.unsqueeze(-1), weight], dim=-1)
+    return weight.reshape(spline_weight.size(0), -1)
+
+
 class KANFunction(torch.autograd.Function):
-    """``y = features(x) @ weight.T`` for ``x`` (rows, in), ``weight`` (out, in*width)."""
+    """``y = features(x) @ W.T`` with ``W = [w_b | w_s c]`` packed from the parameters.
+
+    The packed weight is rebuilt in backward instead of being kept, and the gradients of
+    the three parameters are unpacked here: autograd would otherwise keep the packed copy
+    (and its scaler product) alive between forward and backward.
+    """
 
     @staticmethod
     def forward(  # type: ignore[override]
         ctx: Any,
         x: Tensor,
         grid: Tensor,
-        weight: Tensor,
+        base_weight: Tensor | None,
+        spline_weight: Tensor,
+        spline_scaler: Tensor | None,
         order: int,
         uniform: bool,
-        base: bool,
         clamp: bool,
     ) -> Tensor:
+        base = base_weight is not None
         block = features(x, grid, order, uniform, base, clamp)
-        ctx.save_for_backward(x, grid, weight)
+        weight = _packed_weight(base_weight, spline_weight, spline_scaler)
+        ctx.save_for_backward(x, grid, base_weight, spline_weight, spline_scaler)
         ctx.options = (order, uniform, base, clamp)
         return block @ weight.t()
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, ...]:
-        x, grid, weight = ctx.saved_tensors
-        need_x, _, need_weight = ctx.needs_input_grad[:3]
-        grad_x = grad_weight = None
-        if need_weight:
-            block = features(x, grid, *ctx.options)
-            grad_weight = grad_out.t() @ block
-            del block  # free it before the next (rows, in * width) product: lower peak
+        x, grid, base_weight, spline_weight, spline_scaler = ctx.saved_tensors
+        need_x, _, need_base, need_spline, need_scaler = ctx.needs_input_grad[:5]
+        grad_x = grad_base = grad_spline = grad_scaler = None
+        # Input gradient first, weight gradient second: each (rows, in * width) temporary
+        # is freed before the next one exists, which keeps the peak at one of them.
         if need_x:
+            weight = _packed_weight(base_weight, spline_weight, spline_scaler)
             grad_block = grad_out @ weight
+            del weight
             grad_x = features_grad_x(x, grid, grad_block, *ctx.options)
-        return grad_x, None, grad_weight, None, None, None, None
+            del grad_block
+        if need_base or need_spline or need_scaler:
+            block = features(x, grid, *ctx.options)
+            grad_weight = (grad_out.t() @ block).view(*spline_weight.shape[:2], -1)
+            del block
+            if base_weight is not None:
+                grad_base = grad_weight[..., 0] if need_base else None
+                grad_weight = grad_weight[..., 1:]
+            if spline_scaler is None:
+                grad_spline = grad_weight
+            else:
+                if need_spline:
+                    grad_spline = grad_weight * spline_scaler[..., None]
+                if need_scaler:
+                    grad_scaler = torch.linalg.vecdot(grad_weight, spline_weight)
+        return grad_x, None, grad_base, grad_spline, grad_scaler, None, None, None
 
 
 def kan_linear(
-    x: Tensor, grid: Tensor, weight: Tensor, order: int, uniform: bool, base: bool, clamp: bool
+    x: Tensor,
+    grid: Tensor,
+    base_weight: Tensor | None,
+    spline_weight: Tensor,
+    spline_scaler: Tensor | None,
+    order: int,
+    uniform: bool,
+    clamp: bool,
 ) -> Tensor:
-    """Apply :class:`KANFunction` (see there for the shapes)."""
-    return KANFunction.apply(x, grid, weight, order, uniform, base, clamp)
+    """Apply :class:`KANFunction`: ``x`` (rows, in) -> (rows, out); ``base_weight`` is
+    given only when the base activation (SiLU) is fused into the feature block."""
+    return KANFunction.apply(
+        x, grid, base_weight, spline_weight, spline_scaler, order, uniform, clamp
+    )

@@ -202,19 +202,25 @@ class KANLinear(torch.nn.Module):
                     stacklevel=2,
                 )
         clamp = self.out_of_grid == "clamp"
-        spline = self.scaled_spline_weight()
         if isinstance(self.base_activation, torch.nn.SiLU):
             # SiLU is fused into the feature block: one product with [w_b | w_s c].
-            weight = torch.cat([self.base_weight.unsqueeze(-1), spline], dim=-1)
             out = kan_linear(
-                x, self.grid, weight.reshape(self.out_features, -1), k, self._uniform, True, clamp
+                x,
+                self.grid,
+                self.base_weight,
+                self.spline_weight,
+                self.spline_scaler,
+                k,
+                self._uniform,
+                clamp,
             )
             if self.bias is not None:
                 out = out + self.bias
         else:
             base = F.linear(self.base_activation(x), self.base_weight, self.bias)
-            weight = spline.reshape(self.out_features, -1)
-            out = base + kan_linear(x, self.grid, weight, k, self._uniform, False, clamp)
+            out = base + kan_linear(
+                x, self.grid, None, self.spline_weight, self.spline_scaler, k, self._uniform, clamp
+            )
         return out.reshape(*shape[:-1], self.out_features)
 
     # ------------------------------------------------------------------ grids
