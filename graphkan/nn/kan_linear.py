@@ -249,6 +249,14 @@ class KANLinear(torch.nn.Module):
         scaler and base branch are untouched. Knot spans never have zero width, even
         for a feature that is constant in ``x``.
 
+        When the new grid can represent the old splines on the data (always for
+        polynomial pieces of degree :math:`\le k`, e.g. after training into smooth
+        curves, or for a refinement of the old knots) the function on ``x`` is kept to
+        rounding. Otherwise no spline on :math:`G` new intervals equals the old one, and
+        the refit is its least-squares projection on ``x``: the best the new grid can do,
+        but not exact (for splines of random coefficients it moves the output by a few
+        per cent of its scale).
+
         Args:
             x (torch.Tensor): Data of shape ``(..., in_features)``.
             margin (float, optional): Widening of the data range (default: ``0.01``).
