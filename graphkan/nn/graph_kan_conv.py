@@ -141,6 +141,15 @@ class GraphKANConv(torch.nn.Module):
         edge_weight: Tensor | None = None,
         x0: Tensor | None = None,
     ) -> Tensor:
+        """Apply the layer.
+
+        Args:
+            x (torch.Tensor): Node features ``[N, in]`` or ``[B, N, in]``.
+            edge_index (torch.Tensor or SparseTensor): The graph.
+            edge_weight (torch.Tensor, optional): One weight per edge.
+            x0 (torch.Tensor, optional): The initial residual, shaped like ``x``
+                (default: ``x`` itself).
+        """
         if not isinstance(x, Tensor) or x.dim() not in (2, 3) or x.size(-1) != self.in_channels:
             got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
             raise ValueError(

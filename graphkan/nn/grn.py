@@ -56,10 +56,12 @@ class GRN(torch.nn.Module):
     def forward(
         self, x: Tensor, batch: Tensor | None = None, num_graphs: int | None = None
     ) -> Tensor:
-        """Args:
-        x (torch.Tensor): Node features.
-        batch (torch.Tensor, optional): Graph index of every node, for 2-D ``x``.
-        num_graphs (int, optional): Number of graphs in ``batch`` (saves a host sync).
+        """Normalise each graph's responses.
+
+        Args:
+            x (torch.Tensor): Node features.
+            batch (torch.Tensor, optional): Graph index of every node, for 2-D ``x``.
+            num_graphs (int, optional): Number of graphs in ``batch`` (saves a host sync).
         """
         if not isinstance(x, Tensor) or x.dim() not in (2, 3) or x.size(-1) != self.channels:
             got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__

@@ -186,6 +186,11 @@ class KANLinear(torch.nn.Module):
             raise TypeError(f"KANLinear expects a floating-point input, got {x.dtype}")
 
     def forward(self, x: Tensor) -> Tensor:
+        """Apply the layer.
+
+        Args:
+            x (torch.Tensor): Inputs of shape ``(..., in_features)``.
+        """
         self._check_input(x)
         shape = x.shape
         x = x.reshape(-1, self.in_features)

@@ -345,6 +345,15 @@ class SpectralModulation(MessagePassing):
         edge_weight: Tensor | None = None,
         edge_modulation: Tensor | None = None,
     ) -> Tensor:
+        r"""Compute :math:`\mathbf{P} \mathbf{x}`.
+
+        Args:
+            x (torch.Tensor): Node features ``[N, F]`` or ``[B, N, F]``.
+            edge_index (torch.Tensor or SparseTensor): The graph (see the class docs).
+            edge_weight (torch.Tensor, optional): One weight per edge.
+            edge_modulation (torch.Tensor, optional): One value per input edge, added to
+                the normalised weights (used by learnable modulation).
+        """
         if not isinstance(x, Tensor) or x.dim() not in (2, 3):
             got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
             raise ValueError(f"x must have shape [N, F] or [B, N, F], got {got}")
