@@ -29,8 +29,12 @@ def test_harness_statistics_and_interleaving() -> None:
     assert stats.median == 3.0
     assert (stats.q1, stats.q3, stats.iqr) == (2.0, 4.0, 2.0)
     calls: list[str] = []
-    out = harness.interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")},
-                              reps=4, warmup=1, min_sample_s=0.0)
+    out = harness.interleaved(
+        {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")},
+        reps=4,
+        warmup=1,
+        min_sample_s=0.0,
+    )
     assert set(out) == {"a", "b"} and all(s.n == 4 for s in out.values())
     # Round robin with rotation: each round runs both, the first method alternates.
     timed = calls[2:]  # one warm-up call each (it also calibrates), then 4 rounds x 2
@@ -55,8 +59,9 @@ def test_peak_memory_counts_a_known_allocation() -> None:
 
 
 def test_propagation_tiny_all_paths_agree(tmp_path: Path) -> None:
-    payload = propagation.main([
-        "--sizes", "skeleton:3", "random:300:2000", *FAST, "--out-dir", str(tmp_path)])
+    payload = propagation.main(
+        ["--sizes", "skeleton:3", "random:300:2000", *FAST, "--out-dir", str(tmp_path)]
+    )
     names = {"propagation.json", "propagation.md", "propagation.png"}
     assert names <= {p.name for p in tmp_path.iterdir()}
     data = json.loads((tmp_path / "propagation.json").read_text())
@@ -79,10 +84,23 @@ def test_propagation_tiny_all_paths_agree(tmp_path: Path) -> None:
 
 
 def test_propagation_budget_skips_dense(tmp_path: Path) -> None:
-    payload = propagation.main([
-        "--sizes", "random:2000:8000", "--methods", "dense P (precomputed)",
-        "torch.sparse CSR x2", *FAST, "--memory-budget-gib", "0.01", "--out-dir",
-        str(tmp_path), "--no-plot", "--modes", "fwd"])
+    payload = propagation.main(
+        [
+            "--sizes",
+            "random:2000:8000",
+            "--methods",
+            "dense P (precomputed)",
+            "torch.sparse CSR x2",
+            *FAST,
+            "--memory-budget-gib",
+            "0.01",
+            "--out-dir",
+            str(tmp_path),
+            "--no-plot",
+            "--modes",
+            "fwd",
+        ]
+    )
     methods = payload["cases"][0]["methods"]
     assert "budget" in methods["dense P (precomputed)"]["skipped"]["fwd"]
     assert methods["torch.sparse CSR x2"]["stats"]["fwd"].median > 0
@@ -103,8 +121,7 @@ def test_naive_reference_matches_scipy() -> None:
     import torch
 
     impl = kan_bench.make_impl("naive efficient-kan style", 64, 5, 7, budget=2**30)
-    errors = kan_bench.check_exactness(impl, "naive efficient-kan style", 64, seed=1,
-                                       budget=2**30)
+    errors = kan_bench.check_exactness(impl, "naive efficient-kan style", 64, seed=1, budget=2**30)
     assert errors["y_fp32"] <= 1e-5 and errors["grad_x_fp32"] <= 1e-5
     assert errors["y_fp64"] <= 1e-12 and errors["grad_x_fp64"] <= 1e-12
     # Partition of unity inside the grid range: the reference basis sums to one.
@@ -113,10 +130,25 @@ def test_naive_reference_matches_scipy() -> None:
 
 
 def test_kan_tiny_runs_and_reports(tmp_path: Path) -> None:
-    methods = ["floor Linear(9·in, out)", "Linear(in, out)", "graphkan KANLinear",
-               "naive efficient-kan style"]
-    payload = kan_bench.main(["--shapes", "32x4x8", "--exact-shape", "32x4x8", *FAST,
-                              "--methods", *methods, "--out-dir", str(tmp_path)])
+    methods = [
+        "floor Linear(9·in, out)",
+        "Linear(in, out)",
+        "graphkan KANLinear",
+        "naive efficient-kan style",
+    ]
+    payload = kan_bench.main(
+        [
+            "--shapes",
+            "32x4x8",
+            "--exact-shape",
+            "32x4x8",
+            *FAST,
+            "--methods",
+            *methods,
+            "--out-dir",
+            str(tmp_path),
+        ]
+    )
     assert {"kan.json", "kan.md", "kan.png"} <= {p.name for p in tmp_path.iterdir()}
     shape = payload["shapes"][0]
     assert shape["methods"][methods[0]]["ratio"] == 1.0

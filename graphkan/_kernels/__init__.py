@@ -67,49 +67,113 @@ def unavailable_reason() -> str | None:
 
 @torch.library.custom_op("graphkan::kan_features", mutates_args=())
 def kan_features(
-    x: torch.Tensor, grid: torch.Tensor, base: torch.Tensor, order: int, uniform: bool, clamp: bool
+    x: torch.Tensor, grid: torch.Tensor, gate: torch.Tensor, order: int, uniform: bool, clamp: bool
 ) -> torch.Tensor:
-    """The feature block ``[base, B_0, ..., B_{n-1}]`` of ``x`` (rows, in) as
-    ``(rows, in * width)``; ``base`` holds the base activation's values (rows, in), or is
-    empty for a block of B-splines only."""
+    """The planar feature block of ``x`` (rows, in) as ``(rows, width * in)``: plane ``0``
+    is ``x * gate`` (SiLU when ``gate = sigmoid(x)``) when ``gate`` is (rows, in), plane
+    ``1 + i`` (or ``i`` when ``gate`` is an empty tensor) is ``B_i(x)``."""
     module = _load()
     assert module is not None, "graphkan kernels are not available"
     return module.kan_features(
-        x.contiguous(), grid.contiguous(), base.contiguous(), order, uniform, clamp
+        x.contiguous(), grid.contiguous(), gate.contiguous(), order, uniform, clamp
     )
 
 
 @kan_features.register_fake
-def _(x, grid, base, order, uniform, clamp):
-    width = grid.size(1) - order - 1 + int(base.dim() == 2)
-    return x.new_empty(x.size(0), x.size(1) * width)
+def _(x, grid, gate, order, uniform, clamp):
+    width = grid.size(1) - order - 1 + int(gate.dim() == 2)
+    return x.new_empty(x.size(0), width * x.size(1))
 
 
-@torch.library.custom_op("graphkan::kan_features_grad_x", mutates_args=())
+@torch.library.custom_op("graphkan::kan_features_grad_x", mutates_args=("grad",))
 def kan_features_grad_x(
     x: torch.Tensor,
     grid: torch.Tensor,
     grad: torch.Tensor,
-    base_grad: torch.Tensor,
+    gate: torch.Tensor,
     order: int,
     uniform: bool,
     clamp: bool,
+    write_block: bool,
 ) -> torch.Tensor:
-    """``dL/dx`` (rows, in) from ``dL/dfeatures`` (rows, in * width); ``base_grad`` is the
-    base activation's derivative at ``x`` (or empty, for a block without base slot)."""
+    """``dL/dx`` (rows, in) from ``dL/dblock`` (rows, width * in, contiguous); ``gate`` as
+    in :func:`kan_features`. With ``write_block`` the block of ``x`` then overwrites
+    ``grad`` in place (backward needs both, and this saves a second buffer and pass)."""
     module = _load()
     assert module is not None, "graphkan kernels are not available"
+    if not grad.is_contiguous():
+        raise ValueError("kan_features_grad_x: grad must be contiguous (it may be overwritten)")
     return module.kan_features_grad_x(
         x.contiguous(),
         grid.contiguous(),
-        grad.contiguous(),
-        base_grad.contiguous(),
+        grad,
+        gate.contiguous(),
         order,
         uniform,
         clamp,
+        write_block,
     )
 
 
 @kan_features_grad_x.register_fake
-def _(x, grid, grad, base_grad, order, uniform, clamp):
+def _(x, grid, grad, gate, order, uniform, clamp, write_block):
     return torch.empty_like(x)
+
+
+@torch.library.custom_op("graphkan::kan_pack_weight", mutates_args=())
+def kan_pack_weight(
+    base_weight: torch.Tensor, spline_weight: torch.Tensor, spline_scaler: torch.Tensor
+) -> torch.Tensor:
+    """``[w_b | w_s c]`` as ``(out, width * in)`` in the planar layout of the block;
+    ``base_weight`` and ``spline_scaler`` are (out, in) or empty tensors for none."""
+    module = _load()
+    assert module is not None, "graphkan kernels are not available"
+    return module.kan_pack_weight(
+        base_weight.contiguous(), spline_weight.contiguous(), spline_scaler.contiguous()
+    )
+
+
+@kan_pack_weight.register_fake
+def _(base_weight, spline_weight, spline_scaler):
+    out_features, in_features, num_bases = spline_weight.shape
+    width = num_bases + int(base_weight.dim() == 2)
+    return spline_weight.new_empty(out_features, width * in_features)
+
+
+@torch.library.custom_op("graphkan::kan_unpack_grad", mutates_args=())
+def kan_unpack_grad(
+    grad: torch.Tensor,
+    spline_weight: torch.Tensor,
+    spline_scaler: torch.Tensor,
+    has_base: bool,
+    need_base: bool,
+    need_spline: bool,
+    need_scaler: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The gradients of ``(base_weight, spline_weight, spline_scaler)`` from that of the
+    packed weight (out, width * in); an empty tensor for each one not needed or absent."""
+    module = _load()
+    assert module is not None, "graphkan kernels are not available"
+    grad_base, grad_spline, grad_scaler = module.kan_unpack_grad(
+        grad.contiguous(),
+        spline_weight.contiguous(),
+        spline_scaler.contiguous(),
+        has_base,
+        need_base,
+        need_spline,
+        need_scaler,
+    )
+    return grad_base, grad_spline, grad_scaler
+
+
+@kan_unpack_grad.register_fake
+def _(grad, spline_weight, spline_scaler, has_base, need_base, need_spline, need_scaler):
+    out_features, in_features, _ = spline_weight.shape
+    empty = spline_weight.new_empty(0)
+    return (
+        spline_weight.new_empty(out_features, in_features) if has_base and need_base else empty,
+        torch.empty_like(spline_weight) if need_spline else empty,
+        spline_weight.new_empty(out_features, in_features)
+        if spline_scaler.dim() == 2 and need_scaler
+        else empty,
+    )

@@ -1,7 +1,9 @@
-// Fused CPU kernels of graphkan's KANLinear: the per-input feature block
-// [silu(x), B_0(x), ..., B_{n-1}(x)] (the base slot is optional) and the gradient of a
-// loss with respect to x given the gradient of those features. One pass over the input,
-// writing each feature once; exact local Cox-de Boor values (see graphkan/functional).
+// Fused CPU kernels of graphkan's KANLinear: the planar feature block
+// [silu(x), B_0(x), ..., B_{n-1}(x)] (plane p of a row holds one feature of every input;
+// the SiLU plane is optional) and the gradient of a loss with respect to x given the
+// gradient of that block, which can overwrite it with the block in the same pass. Exact
+// local Cox-de Boor values (see graphkan/functional); cubic splines on uniform grids take
+// a vectorised path.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -136,49 +138,77 @@ inline bool evaluate(const T* t, int64_t m, int k, bool uniform, T x, int64_t* s
   return true;
 }
 
-// Fast path for cubic splines on uniform grids, one row at a time in two phases: a
-// branch-free pass that the compiler vectorises, computing each input's span and its four
-// weights (or their x-derivatives), then the scattered writes. On a uniform grid the
-// position on the grid, clamped to [0, m - 1], gives exactly zero real bases (and
-// derivatives) beyond the ends, so no inside test is needed; NaN inputs are handled by
-// the caller.
-template <typename T>
-__attribute__((noinline)) void cubic_weights(
-    const T* __restrict x, const T* __restrict t0, const T* __restrict inv_h,
-    const T* __restrict lo, const T* __restrict hi, int32_t* __restrict first,
-    T* __restrict w0, T* __restrict w1, T* __restrict w2, T* __restrict w3, int64_t in,
-    T last, int32_t last_span, bool clamp, bool derivative) {
-  for (int64_t p = 0; p < in; ++p) {
-    T xv = x[p];
-    if (clamp) xv = xv < lo[p] ? lo[p] : (xv > hi[p] ? hi[p] : xv);
-    T pos = (xv - t0[p]) * inv_h[p];
-    pos = pos > T(0) ? pos : T(0);  // also maps NaN to 0
-    pos = pos < last ? pos : last;
-    int32_t span = static_cast<int32_t>(pos);
-    span = span < last_span ? span : last_span;
-    const T u = pos - static_cast<T>(span);
-    const T v = T(1) - u, u2 = u * u, v2 = v * v;
-    first[p] = span - 3;
-    if (!derivative) {
-      const T a = v2 * v * T(1.0 / 6.0), d = u2 * u * T(1.0 / 6.0);
-      const T b = u2 * (T(0.5) * u - T(1)) + T(2.0 / 3.0);
-      w0[p] = a; w1[p] = b; w2[p] = T(1) - a - b - d; w3[p] = d;
-    } else {
-      const T a = -T(0.5) * v2 * inv_h[p], d = T(0.5) * u2 * inv_h[p];
-      const T b = u * (T(1.5) * u - T(2)) * inv_h[p];
-      w0[p] = a; w1[p] = b; w2[p] = -(a + b + d); w3[p] = d;
-    }
-  }
+// Fast path for cubic splines on uniform grids. With pos = (x - t_0) / h the position on
+// the grid, B_i(x) = N(pos - i - 2) for the centred cardinal cubic
+//   N(d) = 2/3 - d^2 + |d|^3 / 2 (|d| < 1),  (2 - |d|)^3 / 6 (1 <= |d| < 2),  0 otherwise,
+// the polynomials de Boor's triangle gives on equal spacing. The block is planar, so each
+// basis of eight neighbouring inputs is one branch-free expression on a short vector and
+// one contiguous store. Clamping pos to [0, m - 1] gives exactly zero values and
+// derivatives beyond the grid ends.
+constexpr int kMaxLanes = 16;  // the per-feature constants are padded to this
+
+template <typename T, int L>
+struct VecOf {
+  typedef T type __attribute__((vector_size(L * sizeof(T))));
+};
+
+template <typename T, int L>
+using Vec = typename VecOf<T, L>::type;
+
+template <typename T, int L>
+inline __attribute__((always_inline)) Vec<T, L> load(const T* p) {
+  Vec<T, L> v;
+  __builtin_memcpy(&v, p, sizeof(v));
+  return v;
 }
 
+template <typename T, int L>
+inline __attribute__((always_inline)) void store(T* p, Vec<T, L> v) {
+  __builtin_memcpy(p, &v, sizeof(v));
+}
+
+template <typename T, int L>
+inline __attribute__((always_inline)) Vec<T, L> vmax(Vec<T, L> a, Vec<T, L> b) {
+  return a > b ? a : b;
+}
+
+template <typename T, int L>
+inline __attribute__((always_inline)) Vec<T, L> vmin(Vec<T, L> a, Vec<T, L> b) {
+  return a < b ? a : b;
+}
+
+// N(d) = (max(2 - |d|, 0)^3 - 4 max(1 - |d|, 0)^3) / 6: the two cubic pieces and the
+// zero tail in one branch-free expression (for |d| < 1 it expands to 2/3 - d^2 + |d|^3/2).
+template <typename T, int L>
+inline __attribute__((always_inline)) Vec<T, L> cardinal_cubic(Vec<T, L> d) {
+  const Vec<T, L> zero = {};
+  const Vec<T, L> a = vmax<T, L>(d, -d);
+  const Vec<T, L> outer = vmax<T, L>(T(2) - a, zero), inner = vmax<T, L>(T(1) - a, zero);
+  return (outer * outer * outer - T(4) * (inner * inner * inner)) * T(1.0 / 6.0);
+}
+
+// dN/dd = -sign(d) (max(2 - |d|, 0)^2 / 2 - 2 max(1 - |d|, 0)^2).
+template <typename T, int L>
+inline __attribute__((always_inline)) Vec<T, L> cardinal_cubic_slope(Vec<T, L> d) {
+  const Vec<T, L> zero = {};
+  const Vec<T, L> a = vmax<T, L>(d, -d);
+  const Vec<T, L> outer = vmax<T, L>(T(2) - a, zero), inner = vmax<T, L>(T(1) - a, zero);
+  const Vec<T, L> magnitude = T(0.5) * (outer * outer) - T(2) * (inner * inner);
+  return d < T(0) ? magnitude : -magnitude;
+}
+
+// Per-feature constants of a uniform cubic grid, padded to whole vectors.
 template <typename T>
-struct CubicRow {
-  std::vector<T> t0, inv_h, lo, hi, w0, w1, w2, w3;
-  std::vector<int32_t> first;
-  int64_t in, m;
-  CubicRow(const T* grid, int64_t in_, int64_t m_)
-      : t0(in_), inv_h(in_), lo(in_), hi(in_), w0(in_), w1(in_), w2(in_), w3(in_), first(in_),
-        in(in_), m(m_) {
+struct CubicGrid {
+  std::vector<T> t0, inv_h, lo, hi;
+  int64_t in, padded;
+  T last;  // m - 1, the largest position
+  CubicGrid(const T* grid, int64_t in_, int64_t m)
+      : in(in_), padded((in_ + kMaxLanes - 1) / kMaxLanes * kMaxLanes), last(T(m - 1)) {
+    t0.assign(padded, T(0));
+    inv_h.assign(padded, T(1));
+    lo.assign(padded, T(0));
+    hi.assign(padded, T(0));
     for (int64_t p = 0; p < in; ++p) {
       const T* t = grid + p * m;
       t0[p] = t[0];
@@ -187,129 +217,297 @@ struct CubicRow {
       hi[p] = t[m - 4];
     }
   }
-  void compute(const T* x, bool clamp, bool derivative) {
-    cubic_weights<T>(x, t0.data(), inv_h.data(), lo.data(), hi.data(), first.data(), w0.data(),
-                     w1.data(), w2.data(), w3.data(), in, static_cast<T>(m - 1),
-                     static_cast<int32_t>(m - 2), clamp, derivative);
-  }
 };
 
+// One row of the block, or of its input gradient, for the inputs [p, p + L) (fewer at
+// the end of the row: `count`, through a padded copy). Planes are `in` apart.
+template <typename T, int L, bool kGrad, bool kFull>
+inline __attribute__((always_inline)) Vec<T, L> cubic_chunk(
+    const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+    int64_t p, int count, int64_t n, bool clamp, bool write_block) {
+  typedef Vec<T, L> V;
+  const int64_t in = g.in;
+  auto get = [&](const T* src) __attribute__((always_inline)) {
+    if (kFull) return load<T, L>(src);
+    T buf[L] = {};
+    for (int l = 0; l < count; ++l) buf[l] = src[l];
+    return load<T, L>(buf);
+  };
+  auto put = [&](T* dst, V v) __attribute__((always_inline)) {
+    if (kFull) {
+      store<T, L>(dst, v);
+    } else {
+      T buf[L];
+      store<T, L>(buf, v);
+      for (int l = 0; l < count; ++l) dst[l] = buf[l];
+    }
+  };
+  const V xv = get(x + p), lo = load<T, L>(&g.lo[p]), hi = load<T, L>(&g.hi[p]);
+  const V inv_h = load<T, L>(&g.inv_h[p]);
+  const V xc = clamp ? vmin<T, L>(vmax<T, L>(xv, lo), hi) : xv;
+  V pos = (xc - load<T, L>(&g.t0[p])) * inv_h;
+  pos = pos > T(0) ? pos : V{};  // also maps NaN to 0
+  pos = vmin<T, L>(pos, V{} + g.last);
+  const int64_t offset = gate != nullptr ? 1 : 0;
+  V acc = {};
+  for (int64_t i = 0; i < n; ++i) {
+    const V d = pos - T(i + 2);
+    T* plane = block + (offset + i) * in + p;
+    if (kGrad) acc += get(grad + (offset + i) * in + p) * cardinal_cubic_slope<T, L>(d);
+    if (write_block) put(plane, cardinal_cubic<T, L>(d));
+  }
+  if (kGrad) {
+    acc *= inv_h;
+    // d clamp / dx = 0 outside the grid range: only the base term is left there.
+    if (clamp) acc = (xv < lo) | (xv > hi) ? V{} : acc;
+  }
+  if (gate != nullptr) {
+    const V s = get(gate + p);
+    if (kGrad)  // silu'(x) = s (1 + x (1 - s)) with s = sigmoid(x)
+      acc += get(grad + p) * (s * (T(1) + xv * (T(1) - s)));
+    if (write_block) put(block + p, xv * s);
+  }
+  if (kGrad) put(grad_x + p, acc);
+  return xv - xv;  // zero, or NaN where x is NaN or infinite
+}
+
+// Rows [begin, end): the block (kGrad false) or the input gradient, optionally writing the
+// block over the gradient it has just read (the backward pass needs both, in that order).
+template <typename T, int L, bool kGrad>
+inline __attribute__((always_inline)) void cubic_rows(
+    const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+    int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
+  const int64_t in = g.in, width = n + (gate != nullptr ? 1 : 0);
+  const int64_t offset = gate != nullptr ? 1 : 0;
+  for (int64_t r = begin; r < end; ++r) {
+    const T* xr = x + r * in;
+    const T* gr = gate != nullptr ? gate + r * in : nullptr;
+    T* br = block + r * width * in;
+    const T* dr = kGrad ? grad + r * width * in : nullptr;
+    T* out = kGrad ? grad_x + r * in : nullptr;
+    int64_t p = 0;
+    Vec<T, L> special = {};
+    for (; p + L <= in; p += L)
+      special += cubic_chunk<T, L, kGrad, true>(g, xr, gr, br, dr, out, p, L, n, clamp,
+                                                write_block);
+    if (p < in)
+      special += cubic_chunk<T, L, kGrad, false>(g, xr, gr, br, dr, out, p,
+                                                 static_cast<int>(in - p), n, clamp, write_block);
+    // NaN inputs: their spline features (and input gradients) are NaN, not zero. The sum
+    // of x - x over the row is NaN only if some x is NaN or infinite, which keeps the
+    // check off the fast path.
+    T any = T(0);
+    for (int l = 0; l < L; ++l) any += special[l];
+    if (any == T(0)) continue;
+    for (int64_t q = 0; q < in; ++q) {
+      if (!std::isnan(xr[q])) continue;
+      if (write_block)
+        for (int64_t i = 0; i < n; ++i)
+          br[(offset + i) * in + q] = std::numeric_limits<T>::quiet_NaN();
+      if (kGrad) out[q] = std::numeric_limits<T>::quiet_NaN();
+    }
+  }
+}
+
+// The row loops compiled three times: for AVX-512 and for AVX2 + FMA (picked at run time
+// when the CPU has them) and for the compiler's baseline ISA, so one build serves every
+// machine. Vectors hold 64 bytes with AVX-512, else 32.
+template <typename T, bool kGrad>
+__attribute__((noinline)) void cubic_rows_baseline(
+    const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+    int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
+  cubic_rows<T, 16 / sizeof(T), kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                       write_block);
+}
+
+#if defined(__x86_64__) && defined(__GNUC__)
+#define GRAPHKAN_X86 1
+template <typename T, bool kGrad>
+__attribute__((target("avx2,fma"), noinline)) void cubic_rows_avx2(
+    const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+    int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
+  cubic_rows<T, 32 / sizeof(T), kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                       write_block);
+}
+
+template <typename T, bool kGrad>
+__attribute__((target("avx512f,avx512vl,avx512dq,avx2,fma"), noinline)) void cubic_rows_avx512(
+    const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+    int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
+  cubic_rows<T, 64 / sizeof(T), kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                       write_block);
+}
+
+inline int isa_level() {  // 2: AVX-512, 1: AVX2 + FMA, 0: baseline
+  static const int level = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
+                                   __builtin_cpu_supports("avx512dq")
+                               ? 2
+                               : (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") ? 1 : 0);
+  return level;
+}
+#endif
+
+template <typename T, bool kGrad>
+void cubic_dispatch(const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad,
+                    T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp,
+                    bool write_block) {
+#ifdef GRAPHKAN_X86
+  const int level = isa_level();
+  if (level == 2)
+    return cubic_rows_avx512<T, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                       write_block);
+  if (level == 1)
+    return cubic_rows_avx2<T, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                     write_block);
+#endif
+  cubic_rows_baseline<T, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                write_block);
+}
+
+// The block of rows [begin, end) by the general scheme (any order, any grid).
 template <typename T>
-void features_impl(const T* x, const T* grid, const T* base, T* out, int64_t rows, int64_t in,
-                   int64_t m, int k, bool uniform, bool clamp) {
+void generic_features(const T* x, const T* grid, const T* gate, T* out, int64_t begin,
+                      int64_t end, int64_t in, int64_t m, int k, bool uniform, bool clamp) {
   const int64_t n = m - k - 1;
-  const int64_t width = n + (base != nullptr ? 1 : 0);
-  const int64_t offset = base != nullptr ? 1 : 0;
-  if (uniform && k == 3) {
-    at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
-      CubicRow<T> row(grid, in, m);
-      for (int64_t r = begin; r < end; ++r) {
-        const T* xr = x + r * in;
-        row.compute(xr, clamp, false);
-        T* dst = out + r * in * width;
-        std::fill(dst, dst + in * width, T(0));
-        for (int64_t p = 0; p < in; ++p) {
-          T* cell = dst + p * width;
-          if (base != nullptr) cell[0] = base[r * in + p];
-          cell += offset;
-          const int64_t first = row.first[p];
-          const T w[4] = {row.w0[p], row.w1[p], row.w2[p], row.w3[p]};
-          if (first >= 0 && first + 3 < n) {
-            cell[first] = w[0]; cell[first + 1] = w[1]; cell[first + 2] = w[2];
-            cell[first + 3] = w[3];
-          } else {
-            for (int q = 0; q < 4; ++q)
-              if (first + q >= 0 && first + q < n) cell[first + q] = w[q];
-          }
-          if (std::isnan(xr[p]))
-            for (int64_t i = 0; i < n; ++i) cell[i] = std::numeric_limits<T>::quiet_NaN();
+  const int64_t offset = gate != nullptr ? 1 : 0;
+  const int64_t width = n + offset;
+  T values[kMaxOrder + 1];
+  for (int64_t r = begin; r < end; ++r) {
+    T* row = out + r * width * in;
+    if (gate != nullptr)
+      for (int64_t p = 0; p < in; ++p) row[p] = x[r * in + p] * gate[r * in + p];
+    T* planes = row + offset * in;
+    std::fill(planes, planes + n * in, T(0));
+    for (int64_t p = 0; p < in; ++p) {
+      const T* t = grid + p * m;
+      T xv = x[r * in + p];
+      if (clamp) xv = std::min(std::max(xv, t[k]), t[m - k - 1]);
+      if (std::isnan(xv)) {
+        for (int64_t i = 0; i < n; ++i) planes[i * in + p] = std::numeric_limits<T>::quiet_NaN();
+        continue;
+      }
+      int64_t j;
+      if (!evaluate(t, m, k, uniform, xv, &j, values, static_cast<T*>(nullptr))) continue;
+      for (int q = 0; q <= k; ++q) {
+        const int64_t i = j - k + q;
+        if (i >= 0 && i < n) planes[i * in + p] = values[q];
+      }
+    }
+  }
+}
+
+template <typename T>
+void generic_grad_x(const T* x, const T* grid, const T* grad, const T* gate, T* out,
+                    int64_t begin, int64_t end, int64_t in, int64_t m, int k, bool uniform,
+                    bool clamp) {
+  const int64_t n = m - k - 1;
+  const int64_t offset = gate != nullptr ? 1 : 0;
+  const int64_t width = n + offset;
+  T values[kMaxOrder + 1], derivs[kMaxOrder + 1];
+  for (int64_t r = begin; r < end; ++r) {
+    const T* row = grad + r * width * in;
+    const T* planes = row + offset * in;
+    for (int64_t p = 0; p < in; ++p) {
+      const T* t = grid + p * m;
+      const T xv = x[r * in + p];
+      T acc = T(0);
+      if (gate != nullptr) {
+        const T s = gate[r * in + p];
+        acc = row[p] * (s * (T(1) + xv * (T(1) - s)));
+      }
+      if (std::isnan(xv)) {
+        out[r * in + p] = std::numeric_limits<T>::quiet_NaN();
+        continue;
+      }
+      // d clamp / dx = 0 outside the grid range: only the base term is left there.
+      const bool clamped = clamp && (xv < t[k] || xv > t[m - k - 1]);
+      int64_t j;
+      if (!clamped && evaluate(t, m, k, uniform, xv, &j, values, derivs)) {
+        for (int q = 0; q <= k; ++q) {
+          const int64_t i = j - k + q;
+          if (i >= 0 && i < n) acc += planes[i * in + p] * derivs[q];
         }
       }
+      out[r * in + p] = acc;
+    }
+  }
+}
+
+template <typename T>
+void features_impl(const T* x, const T* grid, const T* gate, T* out, int64_t rows, int64_t in,
+                   int64_t m, int k, bool uniform, bool clamp) {
+  const int64_t n = m - k - 1;
+  if (uniform && k == 3) {
+    const CubicGrid<T> g(grid, in, m);
+    at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
+      cubic_dispatch<T, false>(g, x, gate, out, nullptr, nullptr, begin, end, n, clamp, true);
     });
     return;
   }
-  at::parallel_for(0, rows, 64, [&](int64_t begin, int64_t end) {
-    T values[kMaxOrder + 1];
-    for (int64_t r = begin; r < end; ++r) {
+  at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
+    generic_features<T>(x, grid, gate, out, begin, end, in, m, k, uniform, clamp);
+  });
+}
+
+// The input gradient; with write_block, the block then overwrites `grad` row by row.
+template <typename T>
+void grad_x_impl(const T* x, const T* grid, T* grad, const T* gate, T* out, int64_t rows,
+                 int64_t in, int64_t m, int k, bool uniform, bool clamp, bool write_block) {
+  const int64_t n = m - k - 1;
+  if (uniform && k == 3) {
+    const CubicGrid<T> g(grid, in, m);
+    at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
+      cubic_dispatch<T, true>(g, x, gate, grad, grad, out, begin, end, n, clamp, write_block);
+    });
+    return;
+  }
+  at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
+    generic_grad_x<T>(x, grid, grad, gate, out, begin, end, in, m, k, uniform, clamp);
+    if (write_block)
+      generic_features<T>(x, grid, gate, grad, begin, end, in, m, k, uniform, clamp);
+  });
+}
+
+// The packed weight [w_b | w_s c] in the block's planar layout, (out, width, in), and the
+// parameter gradients from its gradient: each one pass over the weights.
+template <typename T>
+void pack_impl(const T* base, const T* spline, const T* scaler, T* out, int64_t rows,
+               int64_t in, int64_t n) {
+  const int64_t offset = base != nullptr ? 1 : 0, width = n + offset;
+  at::parallel_for(0, rows, 8, [&](int64_t begin, int64_t end) {
+    for (int64_t o = begin; o < end; ++o) {
+      T* w = out + o * width * in;
+      if (base != nullptr)
+        for (int64_t p = 0; p < in; ++p) w[p] = base[o * in + p];
       for (int64_t p = 0; p < in; ++p) {
-        const T* t = grid + p * m;
-        T xv = x[r * in + p];
-        T* dst = out + (r * in + p) * width;
-        if (base != nullptr) *dst++ = base[r * in + p];
-        if (clamp) xv = std::min(std::max(xv, t[k]), t[m - k - 1]);
-        for (int64_t i = 0; i < n; ++i) dst[i] = T(0);
-        if (std::isnan(xv)) {
-          for (int64_t i = 0; i < n; ++i) dst[i] = std::numeric_limits<T>::quiet_NaN();
-          continue;
-        }
-        int64_t j;
-        if (!evaluate(t, m, k, uniform, xv, &j, values, static_cast<T*>(nullptr))) continue;
-        for (int q = 0; q <= k; ++q) {
-          const int64_t i = j - k + q;
-          if (i >= 0 && i < n) dst[i] = values[q];
-        }
+        const T c = scaler != nullptr ? scaler[o * in + p] : T(1);
+        const T* s = spline + (o * in + p) * n;
+        for (int64_t i = 0; i < n; ++i) w[(offset + i) * in + p] = s[i] * c;
       }
     }
   });
 }
 
 template <typename T>
-void grad_x_impl(const T* x, const T* grid, const T* grad, const T* base_grad, T* out,
-                 int64_t rows, int64_t in, int64_t m, int k, bool uniform, bool clamp) {
-  const int64_t n = m - k - 1;
-  const int64_t width = n + (base_grad != nullptr ? 1 : 0);
-  const int64_t offset = base_grad != nullptr ? 1 : 0;
-  if (uniform && k == 3) {
-    at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
-      CubicRow<T> row(grid, in, m);
-      for (int64_t r = begin; r < end; ++r) {
-        const T* xr = x + r * in;
-        row.compute(xr, clamp, true);
-        for (int64_t p = 0; p < in; ++p) {
-          const T* g = grad + (r * in + p) * width;
-          T acc = base_grad != nullptr ? g[0] * base_grad[r * in + p] : T(0);
-          g += offset;
-          const bool clamped = clamp && (xr[p] < row.lo[p] || xr[p] > row.hi[p]);
-          const int64_t first = row.first[p];
-          const T w[4] = {row.w0[p], row.w1[p], row.w2[p], row.w3[p]};
-          if (!clamped) {
-            if (first >= 0 && first + 3 < n) {
-              acc += g[first] * w[0] + g[first + 1] * w[1] + g[first + 2] * w[2] +
-                     g[first + 3] * w[3];
-            } else {
-              for (int q = 0; q < 4; ++q)
-                if (first + q >= 0 && first + q < n) acc += g[first + q] * w[q];
-            }
-          }
-          out[r * in + p] = std::isnan(xr[p]) ? std::numeric_limits<T>::quiet_NaN() : acc;
-        }
-      }
-    });
-    return;
-  }
-  at::parallel_for(0, rows, 64, [&](int64_t begin, int64_t end) {
-    T values[kMaxOrder + 1], derivs[kMaxOrder + 1];
-    for (int64_t r = begin; r < end; ++r) {
+void unpack_impl(const T* grad, const T* spline, const T* scaler, T* grad_base, T* grad_spline,
+                 T* grad_scaler, int64_t rows, int64_t in, int64_t n, bool has_base) {
+  const int64_t offset = has_base ? 1 : 0, width = n + offset;
+  at::parallel_for(0, rows, 8, [&](int64_t begin, int64_t end) {
+    for (int64_t o = begin; o < end; ++o) {
+      const T* g = grad + o * width * in;
+      if (grad_base != nullptr)
+        for (int64_t p = 0; p < in; ++p) grad_base[o * in + p] = g[p];
       for (int64_t p = 0; p < in; ++p) {
-        const T* t = grid + p * m;
-        const T xv = x[r * in + p];
-        const T* g = grad + (r * in + p) * width;
+        const T c = scaler != nullptr ? scaler[o * in + p] : T(1);
+        const T* s = spline + (o * in + p) * n;
+        T* gs = grad_spline != nullptr ? grad_spline + (o * in + p) * n : nullptr;
         T acc = T(0);
-        if (base_grad != nullptr) acc = *g++ * base_grad[r * in + p];
-        if (std::isnan(xv)) {
-          out[r * in + p] = std::numeric_limits<T>::quiet_NaN();
-          continue;
+        for (int64_t i = 0; i < n; ++i) {
+          const T value = g[(offset + i) * in + p];
+          if (gs != nullptr) gs[i] = value * c;
+          acc += value * s[i];
         }
-        // d clamp / dx = 0 outside the grid range: only the base term is left there.
-        const bool clamped = clamp && (xv < t[k] || xv > t[m - k - 1]);
-        int64_t j;
-        if (!clamped && evaluate(t, m, k, uniform, xv, &j, values, derivs)) {
-          for (int q = 0; q <= k; ++q) {
-            const int64_t i = j - k + q;
-            if (i >= 0 && i < n) acc += g[i] * derivs[q];
-          }
-        }
-        out[r * in + p] = acc;
+        if (grad_scaler != nullptr) grad_scaler[o * in + p] = acc;
       }
     }
   });
@@ -326,52 +524,108 @@ void check(const torch::Tensor& x, const torch::Tensor& grid, int64_t order) {
 
 }  // namespace
 
-// base: the base activation's values (rows, in) for the leading slot, or an empty tensor.
-torch::Tensor kan_features(torch::Tensor x, torch::Tensor grid, torch::Tensor base, int64_t order,
+// gate: sigmoid(x) (rows, in) for a leading SiLU plane x * sigmoid(x), or an empty tensor.
+static void check_gate(const torch::Tensor& x, const torch::Tensor& gate) {
+  TORCH_CHECK(gate.dim() != 2 || (gate.sizes() == x.sizes() && gate.is_contiguous() &&
+                                  gate.scalar_type() == x.scalar_type()),
+              "kan_features: gate must match x");
+}
+
+torch::Tensor kan_features(torch::Tensor x, torch::Tensor grid, torch::Tensor gate, int64_t order,
                            bool uniform, bool clamp) {
   check(x, grid, order);
-  const bool has_base = base.dim() == 2;  // an empty 1-D tensor means no base slot
-  TORCH_CHECK(!has_base || (base.sizes() == x.sizes() && base.is_contiguous() &&
-                            base.scalar_type() == x.scalar_type()),
-              "kan_features: base must match x");
+  check_gate(x, gate);
+  const bool has_base = gate.dim() == 2;  // an empty 1-D tensor means no base plane
   const int64_t rows = x.size(0), in = x.size(1), m = grid.size(1);
   const int64_t width = m - order - 1 + (has_base ? 1 : 0);
-  auto out = torch::empty({rows, in * width}, x.options());
+  auto out = torch::empty({rows, width * in}, x.options());
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "kan_features", [&] {
     features_impl<scalar_t>(x.data_ptr<scalar_t>(), grid.data_ptr<scalar_t>(),
-                            has_base ? base.data_ptr<scalar_t>() : nullptr,
+                            has_base ? gate.data_ptr<scalar_t>() : nullptr,
                             out.data_ptr<scalar_t>(), rows, in, m, static_cast<int>(order),
                             uniform, clamp);
   });
   return out;
 }
 
-// base_grad: d base(x) / dx (rows, in) when the block has a base slot, or an empty tensor.
+// d loss / d x from d loss / d block; with write_block, `grad` is overwritten by the block.
 torch::Tensor kan_features_grad_x(torch::Tensor x, torch::Tensor grid, torch::Tensor grad,
-                                  torch::Tensor base_grad, int64_t order, bool uniform,
-                                  bool clamp) {
+                                  torch::Tensor gate, int64_t order, bool uniform, bool clamp,
+                                  bool write_block) {
   check(x, grid, order);
-  const bool has_base = base_grad.dim() == 2;
+  check_gate(x, gate);
+  const bool has_base = gate.dim() == 2;
   const int64_t rows = x.size(0), in = x.size(1), m = grid.size(1);
   const int64_t width = m - order - 1 + (has_base ? 1 : 0);
   TORCH_CHECK(grad.is_contiguous() && grad.numel() == rows * in * width &&
                   grad.scalar_type() == x.scalar_type(),
-              "kan_features_grad_x: grad of shape (rows, in * width) expected");
-  TORCH_CHECK(!has_base || (base_grad.sizes() == x.sizes() && base_grad.is_contiguous() &&
-                            base_grad.scalar_type() == x.scalar_type()),
-              "kan_features_grad_x: base_grad must match x");
+              "kan_features_grad_x: grad of shape (rows, width * in) expected");
   auto out = torch::empty_like(x);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "kan_features_grad_x", [&] {
     grad_x_impl<scalar_t>(x.data_ptr<scalar_t>(), grid.data_ptr<scalar_t>(),
                           grad.data_ptr<scalar_t>(),
-                          has_base ? base_grad.data_ptr<scalar_t>() : nullptr,
+                          has_base ? gate.data_ptr<scalar_t>() : nullptr,
                           out.data_ptr<scalar_t>(), rows, in, m, static_cast<int>(order),
-                          uniform, clamp);
+                          uniform, clamp, write_block);
   });
   return out;
 }
 
+static void check_weights(const torch::Tensor& base, const torch::Tensor& spline,
+                          const torch::Tensor& scaler) {
+  TORCH_CHECK(spline.dim() == 3 && spline.is_contiguous(),
+              "kan_pack_weight: spline weight (out, in, n), contiguous, expected");
+  for (const torch::Tensor* t : {&base, &scaler})
+    TORCH_CHECK(t->dim() != 2 || (t->size(0) == spline.size(0) && t->size(1) == spline.size(1) &&
+                                  t->is_contiguous() && t->scalar_type() == spline.scalar_type()),
+                "kan_pack_weight: base weight and scaler must be (out, in) like the splines");
+}
+
+// base, scaler: (out, in) or empty 1-D tensors for none.
+torch::Tensor kan_pack_weight(torch::Tensor base, torch::Tensor spline, torch::Tensor scaler) {
+  check_weights(base, spline, scaler);
+  const bool has_base = base.dim() == 2, has_scaler = scaler.dim() == 2;
+  const int64_t rows = spline.size(0), in = spline.size(1), n = spline.size(2);
+  auto out = torch::empty({rows, (n + (has_base ? 1 : 0)) * in}, spline.options());
+  AT_DISPATCH_FLOATING_TYPES(spline.scalar_type(), "kan_pack_weight", [&] {
+    pack_impl<scalar_t>(has_base ? base.data_ptr<scalar_t>() : nullptr,
+                        spline.data_ptr<scalar_t>(),
+                        has_scaler ? scaler.data_ptr<scalar_t>() : nullptr,
+                        out.data_ptr<scalar_t>(), rows, in, n);
+  });
+  return out;
+}
+
+// Gradients of (base weight, spline weight, scaler) from that of the packed weight; an
+// empty tensor for each one not asked for (or without a base plane / scaler).
+std::vector<torch::Tensor> kan_unpack_grad(torch::Tensor grad, torch::Tensor spline,
+                                           torch::Tensor scaler, bool has_base, bool need_base,
+                                           bool need_spline, bool need_scaler) {
+  check_weights(torch::empty({0}, spline.options()), spline, scaler);
+  const bool has_scaler = scaler.dim() == 2;
+  const int64_t rows = spline.size(0), in = spline.size(1), n = spline.size(2);
+  TORCH_CHECK(grad.is_contiguous() && grad.scalar_type() == spline.scalar_type() &&
+                  grad.numel() == rows * (n + (has_base ? 1 : 0)) * in,
+              "kan_unpack_grad: gradient of the packed weight expected");
+  auto empty = torch::empty({0}, spline.options());
+  auto grad_base = has_base && need_base ? torch::empty({rows, in}, spline.options()) : empty;
+  auto grad_spline = need_spline ? torch::empty_like(spline) : empty;
+  auto grad_scaler = has_scaler && need_scaler ? torch::empty({rows, in}, spline.options()) : empty;
+  AT_DISPATCH_FLOATING_TYPES(spline.scalar_type(), "kan_unpack_grad", [&] {
+    unpack_impl<scalar_t>(grad.data_ptr<scalar_t>(), spline.data_ptr<scalar_t>(),
+                          has_scaler ? scaler.data_ptr<scalar_t>() : nullptr,
+                          grad_base.numel() ? grad_base.data_ptr<scalar_t>() : nullptr,
+                          grad_spline.numel() ? grad_spline.data_ptr<scalar_t>() : nullptr,
+                          grad_scaler.numel() ? grad_scaler.data_ptr<scalar_t>() : nullptr, rows,
+                          in, n, has_base);
+  });
+  return {grad_base, grad_spline, grad_scaler};
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("kan_features", &kan_features, "KAN feature block [silu(x), B(x)] (CPU)");
-  m.def("kan_features_grad_x", &kan_features_grad_x, "d loss / d x from d loss / d features");
+  m.def("kan_features", &kan_features, "planar KAN feature block [silu(x), B(x)] (CPU)");
+  m.def("kan_features_grad_x", &kan_features_grad_x,
+        "d loss / d x from d loss / d block, optionally writing the block over the gradient");
+  m.def("kan_pack_weight", &kan_pack_weight, "[w_b | w_s c] in the planar block layout");
+  m.def("kan_unpack_grad", &kan_unpack_grad, "parameter gradients from the packed weight's");
 }

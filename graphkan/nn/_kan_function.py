@@ -34,54 +34,120 @@ def _silu_grad(x: Tensor) -> Tensor:
     return sigmoid * (1 + x * (1 - sigmoid))
 
 
+def _gate(x: Tensor, base: bool) -> Tensor:
+    # The kernels take sigmoid(x) and form silu(x) = x sigmoid(x) and its derivative
+    # themselves: one vectorised torch op instead of four.
+    return torch.sigmoid(x) if base else x.new_empty(0)
+
+
 def features(x: Tensor, grid: Tensor, order: int, uniform: bool, base: bool, clamp: bool) -> Tensor:
-    """The feature block of ``x`` (rows, in) as ``(rows, in * (n + base))``."""
+    """The planar feature block of ``x`` (rows, in) as ``(rows, width * in)``: plane 0 is
+    ``silu(x)`` when ``base``, the next ``n`` planes are ``B_0(x), ..., B_{n-1}(x)``."""
     if _use_kernels(x, order):
-        base_values = F.silu(x) if base else x.new_empty(0)  # vectorised by torch
-        return _kernels.kan_features(x, grid, base_values, order, uniform, clamp)
+        return _kernels.kan_features(x, grid, _gate(x, base), order, uniform, clamp)
     spline_in = _clamped(x, grid, order) if clamp else x
     basis, _ = basis_and_derivative(spline_in, grid, order, uniform=uniform)
+    planes = basis.transpose(1, 2)  # (rows, n, in)
     if base:
-        basis = torch.cat([F.silu(x).unsqueeze(-1), basis], dim=-1)
-    return basis.reshape(x.size(0), x.size(1) * basis.size(-1))
+        planes = torch.cat([F.silu(x).unsqueeze(1), planes], dim=1)
+    return planes.reshape(x.size(0), planes.size(1) * x.size(1))
 
 
 def features_grad_x(
-    x: Tensor, grid: Tensor, grad: Tensor, order: int, uniform: bool, base: bool, clamp: bool
-) -> Tensor:
-    """``dL/dx`` from ``dL/dfeatures`` (rows, in * (n + base))."""
+    x: Tensor,
+    grid: Tensor,
+    grad: Tensor,
+    order: int,
+    uniform: bool,
+    base: bool,
+    clamp: bool,
+    write_block: bool = False,
+) -> tuple[Tensor, Tensor | None]:
+    """``dL/dx`` from ``dL/dblock`` (rows, width * in), and the block itself when
+    ``write_block`` (the kernels write it over ``grad``, which must then be a temporary)."""
     if _use_kernels(x, order):
-        base_grad = _silu_grad(x) if base else x.new_empty(0)
-        return _kernels.kan_features_grad_x(x, grid, grad, base_grad, order, uniform, clamp)
+        grad = grad.contiguous()
+        grad_x = _kernels.kan_features_grad_x(
+            x, grid, grad, _gate(x, base), order, uniform, clamp, write_block
+        )
+        return grad_x, (grad if write_block else None)
     rows, in_features = x.shape
-    grad = grad.view(rows, in_features, -1)
+    planes = grad.view(rows, -1, in_features)
     spline_in = _clamped(x, grid, order) if clamp else x
     _, deriv = basis_and_derivative(
         spline_in, grid, order, uniform=uniform, values=False, derivative=True
     )
     if clamp:  # the clamp's derivative is 0 outside the grid range
         deriv = deriv * (spline_in == x).unsqueeze(-1)
-    if not base:
-        return torch.linalg.vecdot(grad, deriv)
-    return grad[..., 0] * _silu_grad(x) + torch.linalg.vecdot(grad[..., 1:], deriv)
+    deriv = deriv.transpose(1, 2)  # (rows, n, in), the block's layout
+    if base:
+        grad_x = planes[:, 0] * _silu_grad(x) + (planes[:, 1:] * deriv).sum(1)
+    else:
+        grad_x = (planes * deriv).sum(1)
+    block = features(x, grid, order, uniform, base, clamp) if write_block else None
+    return grad_x, block
 
 
 def _packed_weight(
     base_weight: Tensor | None, spline_weight: Tensor, spline_scaler: Tensor | None
 ) -> Tensor:
-    """``[w_b | w_s c]`` as ``(out, in * width)``, the layout of the feature block."""
-    weight = spline_weight if spline_scaler is None else spline_weight * spline_scaler[..., None]
+    """``[w_b | w_s c]`` in the planar layout of the block, as ``(out, width * in)``."""
+    if _use_kernels(spline_weight, 0):
+        none = spline_weight.new_empty(0)
+        return _kernels.kan_pack_weight(
+            none if base_weight is None else base_weight,
+            spline_weight,
+            none if spline_scaler is None else spline_scaler,
+        )
+    out_features, in_features, num_bases = spline_weight.shape
+    offset = 0 if base_weight is None else 1
+    weight = spline_weight.new_empty(out_features, offset + num_bases, in_features)
     if base_weight is not None:
-        weight = torch.cat([base_weight.unsqueeze(-1), weight], dim=-1)
-    return weight.reshape(spline_weight.size(0), -1)
+        weight[:, 0].copy_(base_weight)
+    splines = weight[:, offset:].transpose(1, 2)  # (out, in, n) view into the planes
+    if spline_scaler is None:
+        splines.copy_(spline_weight)
+    else:
+        torch.mul(spline_weight, spline_scaler.unsqueeze(-1), out=splines)
+    return weight.view(out_features, -1)
+
+
+def _unpacked_grad(
+    grad_weight: Tensor,
+    base_weight: Tensor | None,
+    spline_weight: Tensor,
+    spline_scaler: Tensor | None,
+) -> tuple[Tensor | None, Tensor, Tensor | None]:
+    """The gradients of ``(w_b, w_s, c)`` from that of ``[w_b | w_s c]`` (out, width * in)."""
+    has_base = base_weight is not None
+    if _use_kernels(spline_weight, 0):
+        none = spline_weight.new_empty(0)
+        scaler = none if spline_scaler is None else spline_scaler
+        grad_base, grad_spline, grad_scaler = _kernels.kan_unpack_grad(
+            grad_weight, spline_weight, scaler, has_base, True, True, True
+        )
+        return (
+            grad_base if has_base else None,
+            grad_spline,
+            None if spline_scaler is None else grad_scaler,
+        )
+    out_features, in_features, _ = spline_weight.shape
+    grad_weight = grad_weight.view(out_features, -1, in_features)
+    grad_base = grad_weight[:, 0] if has_base else None
+    grad_splines = grad_weight[:, int(has_base) :].transpose(1, 2)  # (out, in, n), strided
+    if spline_scaler is None:
+        return grad_base, grad_splines.contiguous(), None
+    grad_spline = torch.mul(grad_splines, spline_scaler.unsqueeze(-1))
+    return grad_base, grad_spline, torch.linalg.vecdot(grad_splines, spline_weight)
 
 
 class KANFunction(torch.autograd.Function):
-    """``y = features(x) @ W.T`` with ``W = [w_b | w_s c]`` packed from the parameters.
+    """``y = features(x) @ W.T + bias`` with ``W = [w_b | w_s c]`` packed from the
+    parameters.
 
     The packed weight is rebuilt in backward instead of being kept, and the gradients of
-    the three parameters are unpacked here: autograd would otherwise keep the packed copy
-    (and its scaler product) alive between forward and backward.
+    the parameters are unpacked here: autograd would otherwise keep the packed copy (and
+    its scaler product) alive between forward and backward.
     """
 
     @staticmethod
@@ -92,6 +158,7 @@ class KANFunction(torch.autograd.Function):
         base_weight: Tensor | None,
         spline_weight: Tensor,
         spline_scaler: Tensor | None,
+        bias: Tensor | None,
         order: int,
         uniform: bool,
         clamp: bool,
@@ -101,37 +168,43 @@ class KANFunction(torch.autograd.Function):
         weight = _packed_weight(base_weight, spline_weight, spline_scaler)
         ctx.save_for_backward(x, grid, base_weight, spline_weight, spline_scaler)
         ctx.options = (order, uniform, base, clamp)
-        return block @ weight.t()
+        if bias is None:
+            return block @ weight.t()
+        return torch.addmm(bias, block, weight.t())
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, ...]:
         x, grid, base_weight, spline_weight, spline_scaler = ctx.saved_tensors
-        need_x, _, need_base, need_spline, need_scaler = ctx.needs_input_grad[:5]
-        grad_x = grad_base = grad_spline = grad_scaler = None
-        # Input gradient first, weight gradient second: each (rows, in * width) temporary
-        # is freed before the next one exists, which keeps the peak at one of them.
+        need_x, _, need_base, need_spline, need_scaler, need_bias = ctx.needs_input_grad[:6]
+        need_weight = need_base or need_spline or need_scaler
+        grad_x = grad_base = grad_spline = grad_scaler = grad_bias = None
+        grad_out = grad_out.contiguous()
+        if need_bias:
+            grad_bias = grad_out.sum(0)
+        block = None
         if need_x:
+            # One pass reads dL/dblock for the input gradient and writes the block over
+            # it for the weight gradient: a single (rows, width * in) buffer at a time.
             weight = _packed_weight(base_weight, spline_weight, spline_scaler)
             grad_block = grad_out @ weight
             del weight
-            grad_x = features_grad_x(x, grid, grad_block, *ctx.options)
+            grad_x, block = features_grad_x(
+                x, grid, grad_block, *ctx.options, write_block=need_weight
+            )
             del grad_block
-        if need_base or need_spline or need_scaler:
-            block = features(x, grid, *ctx.options)
-            grad_weight = (grad_out.t() @ block).view(*spline_weight.shape[:2], -1)
+        if need_weight:
+            if block is None:
+                block = features(x, grid, *ctx.options)
+            grad_weight = grad_out.t() @ block
             del block
-            if base_weight is not None:
-                grad_base = grad_weight[..., 0] if need_base else None
-                grad_weight = grad_weight[..., 1:]
-            if spline_scaler is None:
-                grad_spline = grad_weight
-            else:
-                if need_spline:
-                    grad_spline = grad_weight * spline_scaler[..., None]
-                if need_scaler:
-                    grad_scaler = torch.linalg.vecdot(grad_weight, spline_weight)
-        return grad_x, None, grad_base, grad_spline, grad_scaler, None, None, None
+            grad_base, grad_spline, grad_scaler = _unpacked_grad(
+                grad_weight, base_weight, spline_weight, spline_scaler
+            )
+            grad_base = grad_base if need_base else None
+            grad_spline = grad_spline if need_spline else None
+            grad_scaler = grad_scaler if need_scaler else None
+        return (grad_x, None, grad_base, grad_spline, grad_scaler, grad_bias, None, None, None)
 
 
 def kan_linear(
@@ -140,6 +213,7 @@ def kan_linear(
     base_weight: Tensor | None,
     spline_weight: Tensor,
     spline_scaler: Tensor | None,
+    bias: Tensor | None,
     order: int,
     uniform: bool,
     clamp: bool,
@@ -147,5 +221,5 @@ def kan_linear(
     """Apply :class:`KANFunction`: ``x`` (rows, in) -> (rows, out); ``base_weight`` is
     given only when the base activation (SiLU) is fused into the feature block."""
     return KANFunction.apply(
-        x, grid, base_weight, spline_weight, spline_scaler, order, uniform, clamp
+        x, grid, base_weight, spline_weight, spline_scaler, bias, order, uniform, clamp
     )

@@ -215,16 +215,23 @@ class KANLinear(torch.nn.Module):
                 self.base_weight,
                 self.spline_weight,
                 self.spline_scaler,
+                self.bias,
                 k,
                 self._uniform,
                 clamp,
             )
-            if self.bias is not None:
-                out = out + self.bias
         else:
             base = F.linear(self.base_activation(x), self.base_weight, self.bias)
             out = base + kan_linear(
-                x, self.grid, None, self.spline_weight, self.spline_scaler, k, self._uniform, clamp
+                x,
+                self.grid,
+                None,
+                self.spline_weight,
+                self.spline_scaler,
+                None,
+                k,
+                self._uniform,
+                clamp,
             )
         return out.reshape(*shape[:-1], self.out_features)
 

@@ -1,0 +1,161 @@
+"""The fused C++ kernels against the plain torch path and scipy, at every shape class.
+
+The vectorised cubic path handles inputs in groups of eight, with a partial group at the
+end of each row; the general path covers other orders and non-uniform grids. Both must
+give the torch implementation's block and input gradient for any row width, any grid size,
+with and without the SiLU plane, clamped or not, at knots, outside the grid and for NaN/inf.
+"""
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.interpolate import BSpline
+
+from graphkan import _kernels
+from graphkan.functional import make_grid
+from graphkan.functional.bspline import is_uniform_grid
+from graphkan.nn import KANLinear, _kan_function
+
+pytestmark = pytest.mark.skipif(
+    not _kernels.available(), reason=f"fused kernels unavailable: {_kernels.unavailable_reason()}"
+)
+
+
+def torch_path(monkeypatch_fn, *args, **kwargs):
+    """Run ``monkeypatch_fn`` with the kernels switched off."""
+    original = _kan_function._use_kernels
+    _kan_function._use_kernels = lambda x, order: False
+    try:
+        return monkeypatch_fn(*args, **kwargs)
+    finally:
+        _kan_function._use_kernels = original
+
+
+def awkward_inputs(rows: int, in_features: int, grid: torch.Tensor, generator) -> torch.Tensor:
+    """Random inputs inside and outside the grid, with some exactly on knots."""
+    low, high = grid[:, 0], grid[:, -1]
+    span = high - low
+    x = low - 0.2 * span + 1.4 * span * torch.rand(rows, in_features, generator=generator)
+    x = x.to(grid.dtype)
+    knots = torch.randint(0, grid.size(1), (rows, in_features), generator=generator)
+    on_knot = torch.rand(rows, in_features, generator=generator) < 0.15
+    x[on_knot] = grid.gather(1, knots.t()).t()[on_knot]
+    return x
+
+
+CASES = [
+    # (in_features, grid_size, order, uniform)
+    (1, 5, 3, True),
+    (7, 5, 3, True),
+    (8, 5, 3, True),
+    (9, 5, 3, True),
+    (17, 3, 3, True),
+    (24, 10, 3, True),
+    (13, 5, 2, True),
+    (11, 5, 1, True),
+    (10, 4, 3, False),
+    (9, 6, 4, False),
+]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("base", [True, False])
+@pytest.mark.parametrize("clamp", [False, True])
+@pytest.mark.parametrize("case", CASES)
+def test_block_and_input_gradient_match_the_torch_path(case, clamp, base, dtype):
+    in_features, grid_size, order, uniform = case
+    generator = torch.Generator().manual_seed(hash(case) % 2**31)
+    grid = make_grid(in_features, grid_size, order, (-1.0, 1.0), dtype=dtype)
+    assert is_uniform_grid(grid)
+    if not uniform:
+        grid = grid + 0.05 * torch.rand(grid.shape, generator=generator, dtype=dtype)
+        grid = grid.sort(dim=1).values
+        assert not is_uniform_grid(grid)
+    x = awkward_inputs(37, in_features, grid, generator)
+    args = (x, grid, order, uniform, base, clamp)
+    # Sums of products cancel: the absolute tolerance is relative to the result's scale.
+    eps = 1e-12 if dtype == torch.float64 else 2e-6
+    block = _kan_function.features(*args)
+    expected_block = torch_path(_kan_function.features, *args)
+    torch.testing.assert_close(block, expected_block, atol=eps, rtol=0)
+    grad = torch.randn(block.shape, generator=generator, dtype=dtype)
+    grad_x, written = _kan_function.features_grad_x(
+        x, grid, grad.clone(), order, uniform, base, clamp, write_block=True
+    )
+    expected_grad_x, _ = torch_path(
+        _kan_function.features_grad_x, x, grid, grad, order, uniform, base, clamp
+    )
+    scale = expected_grad_x.abs().max().item()
+    torch.testing.assert_close(grad_x, expected_grad_x, atol=eps * scale, rtol=0)
+    torch.testing.assert_close(written, expected_block, atol=eps, rtol=0)
+    only_grad, untouched = _kan_function.features_grad_x(x, grid, grad, order, uniform, base, clamp)
+    torch.testing.assert_close(only_grad, expected_grad_x, atol=eps * scale, rtol=0)
+    assert untouched is None
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    rows=st.integers(1, 5),
+    in_features=st.integers(1, 33),
+    grid_size=st.integers(1, 12),
+    seed=st.integers(0, 2**16),
+)
+def test_cubic_fast_path_equals_scipy(rows, in_features, grid_size, seed):
+    """float64 block of the vectorised path against scipy's B-splines, plane by plane."""
+    generator = torch.Generator().manual_seed(seed)
+    grid = make_grid(in_features, grid_size, 3, (-2.0, 3.0), dtype=torch.float64)
+    x = awkward_inputs(rows, in_features, grid, generator)
+    block = _kan_function.features(x, grid, 3, True, True, False)
+    planes = block.view(rows, -1, in_features).numpy()
+    xs = x.numpy()
+    np.testing.assert_allclose(planes[:, 0], xs / (1 + np.exp(-xs)), rtol=1e-14, atol=1e-15)
+    for p in range(in_features):
+        t = grid[p].numpy()
+        for i in range(t.size - 4):
+            spline = BSpline.basis_element(t[i : i + 5], extrapolate=False)(xs[:, p])
+            np.testing.assert_allclose(planes[:, 1 + i, p], np.nan_to_num(spline), atol=1e-12)
+
+
+def test_non_finite_inputs_in_full_and_partial_groups():
+    grid = make_grid(19, 5, 3, (-1.0, 1.0))
+    x = torch.rand(3, 19) * 2 - 1
+    x[0, 2] = float("nan")  # in a full group of eight
+    x[1, 17] = float("nan")  # in the partial group at the end of the row
+    x[2, 5] = float("inf")
+    x[2, 6] = -float("inf")
+    block = _kan_function.features(x, grid, 3, True, True, False).view(3, -1, 19)
+    expected = torch_path(_kan_function.features, x, grid, 3, True, True, False).view(3, -1, 19)
+    nan = torch.isnan(x).unsqueeze(1).expand_as(block)
+    torch.testing.assert_close(block[~nan], expected[~nan], equal_nan=True)  # silu(-inf) = nan
+    # A NaN input poisons its features on both paths (the kernels: every spline plane).
+    assert torch.isnan(block[0, 1:, 2]).all() and torch.isnan(block[1, 1:, 17]).all()
+    assert torch.isnan(expected[0, 1:, 2]).any() and torch.isnan(expected[1, 1:, 17]).any()
+    assert (block[2, 1:, 5:7] == 0).all()  # beyond the grid every spline vanishes
+    finite = torch.isfinite(x)
+    grad = torch.randn(block.shape)
+    grad_x, _ = _kan_function.features_grad_x(x, grid, grad.view(3, -1), 3, True, True, False)
+    assert torch.isnan(grad_x[~torch.isfinite(x) & torch.isnan(x)]).all()
+    assert torch.isfinite(grad_x[finite]).all()
+
+
+@pytest.mark.parametrize("in_features", [5, 16, 21])
+def test_gradcheck_on_the_fast_path(in_features):
+    torch.manual_seed(in_features)
+    layer = KANLinear(in_features, 3, grid_size=5).double()
+    with torch.no_grad():
+        layer.spline_weight.normal_()
+    x = (torch.rand(4, in_features, dtype=torch.float64) * 2.4 - 1.2).requires_grad_()
+    params = (layer.base_weight, layer.spline_weight, layer.spline_scaler, layer.bias)
+    assert torch.autograd.gradcheck(lambda x, *p: layer(x), (x, *params))
+
+
+def test_fast_path_float32_is_close_to_float64():
+    torch.manual_seed(0)
+    layer = KANLinear(240, 240).double()
+    x = torch.randn(64, 240, dtype=torch.float64) * 0.6
+    exact = layer(x)
+    approximate = layer.float()(x.float()).double()
+    error = ((approximate - exact).abs().max() / exact.abs().max()).item()
+    assert error < 1e-5
