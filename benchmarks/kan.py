@@ -441,6 +441,9 @@ def run_shape(shape: tuple[int, int, int], methods: list[str], args: argparse.Na
         result["methods"][name]["stats"] = st
         result["methods"][name]["ratio"] = H.paired_ratio(st, floor_for.get(name))
         if not args.no_memory:
+            # graphkan keeps reusable scratch buffers between calls; free them first so
+            # that the measured peak counts them.
+            release_workspace()
             result["methods"][name]["peak_bytes"] = H.peak_memory_bytes(steps[name])
     floor = result["methods"].get(ALL_METHODS[0], {})
     for entry in result["methods"].values():
@@ -633,6 +636,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output file stem (default: the script name, + _quick with --quick)")
     p.add_argument("--no-plot", action="store_true", help="do not write the PNG")
     return p
+
+
+def release_workspace() -> None:
+    """Free graphkan's kept scratch buffers (if graphkan is importable)."""
+    try:
+        from graphkan.nn import release_workspace as release
+    except ImportError:
+        return
+    release()
 
 
 def _graphkan_kernels() -> str:

@@ -293,6 +293,38 @@ def test_out_of_grid_modes():
         warn(torch.zeros(4, 2))
 
 
+@pytest.mark.parametrize("need_input_grad", [True, False])
+def test_row_tiles_give_the_untiled_result(monkeypatch, need_input_grad):
+    """Large inputs go through in tiles of rows; forced here to tiles of 7 rows (the last
+    one partial), values and every gradient must equal the one-tile computation."""
+    torch.manual_seed(0)
+    layer = KANLinear(5, 3).double()
+    with torch.no_grad():
+        layer.spline_weight.normal_()
+        layer.bias.normal_()
+    x = (torch.rand(30, 5, dtype=torch.float64) * 2.4 - 1.2).requires_grad_(need_input_grad)
+    grad_out = torch.randn(30, 3, dtype=torch.float64)
+
+    def run():
+        layer.zero_grad(set_to_none=True)
+        x.grad = None
+        y = layer(x)
+        y.backward(grad_out)
+        grads = [p.grad.clone() for p in layer.parameters()]
+        return y.detach(), grads, (x.grad.clone() if need_input_grad else None)
+
+    y_whole, grads_whole, dx_whole = run()
+    monkeypatch.setattr(_kan_function, "TILE_ELEMENTS", 1)
+    monkeypatch.setattr(_kan_function, "MIN_TILE_ROWS", 7)
+    y_tiled, grads_tiled, dx_tiled = run()
+    torch.testing.assert_close(y_tiled, y_whole, rtol=1e-13, atol=1e-13)
+    for tiled, whole in zip(grads_tiled, grads_whole, strict=True):
+        torch.testing.assert_close(tiled, whole, rtol=1e-13, atol=1e-13)
+    if need_input_grad:
+        torch.testing.assert_close(dx_tiled, dx_whole, rtol=1e-13, atol=1e-13)
+    assert torch.autograd.gradcheck(lambda x: layer(x), (x.detach().requires_grad_(),))
+
+
 def test_non_finite_inputs_poison_only_their_row():
     layer = KANLinear(3, 2)
     x = torch.randn(4, 3)

@@ -50,6 +50,16 @@ def _load() -> ModuleType | None:
     return _module
 
 
+def eager_module() -> ModuleType | None:
+    """The compiled module itself, for eager calls: the :mod:`torch.library` wrappers below
+    (which ``torch.compile`` needs) cost tens of microseconds per call, which small layers
+    notice. Its functions take contiguous tensors and ``kan_features`` an ``out`` buffer
+    (empty to allocate). ``None`` when the kernels are unavailable or while compiling."""
+    if torch.compiler.is_compiling():
+        return None
+    return _module if _module is not None else _load()
+
+
 def available() -> bool:
     """Whether the fused kernels are built (builds them on the first eager call)."""
     if _module is not None:
@@ -75,7 +85,7 @@ def kan_features(
     module = _load()
     assert module is not None, "graphkan kernels are not available"
     return module.kan_features(
-        x.contiguous(), grid.contiguous(), gate.contiguous(), order, uniform, clamp
+        x.contiguous(), grid.contiguous(), gate.contiguous(), order, uniform, clamp, x.new_empty(0)
     )
 
 
@@ -129,7 +139,10 @@ def kan_pack_weight(
     module = _load()
     assert module is not None, "graphkan kernels are not available"
     return module.kan_pack_weight(
-        base_weight.contiguous(), spline_weight.contiguous(), spline_scaler.contiguous()
+        base_weight.contiguous(),
+        spline_weight.contiguous(),
+        spline_scaler.contiguous(),
+        spline_weight.new_empty(0),
     )
 
 

@@ -227,19 +227,21 @@ inline __attribute__((always_inline)) Vec<T, L> cubic_chunk(
     int64_t p, int count, int64_t n, bool clamp, bool write_block) {
   typedef Vec<T, L> V;
   const int64_t in = g.in;
+  // The partial group goes lane by lane (a guarded loop, which compilers keep inline
+  // instead of calling memcpy for a few bytes).
   auto get = [&](const T* src) __attribute__((always_inline)) {
     if (kFull) return load<T, L>(src);
-    T buf[L] = {};
-    for (int l = 0; l < count; ++l) buf[l] = src[l];
-    return load<T, L>(buf);
+    V v = {};
+    for (int l = 0; l < L; ++l)
+      if (l < count) v[l] = src[l];
+    return v;
   };
   auto put = [&](T* dst, V v) __attribute__((always_inline)) {
     if (kFull) {
       store<T, L>(dst, v);
     } else {
-      T buf[L];
-      store<T, L>(buf, v);
-      for (int l = 0; l < count; ++l) dst[l] = buf[l];
+      for (int l = 0; l < L; ++l)
+        if (l < count) dst[l] = v[l];
     }
   };
   const V xv = get(x + p), lo = load<T, L>(&g.lo[p]), hi = load<T, L>(&g.hi[p]);
@@ -531,14 +533,21 @@ static void check_gate(const torch::Tensor& x, const torch::Tensor& gate) {
               "kan_features: gate must match x");
 }
 
+// out: a contiguous (rows, width * in) buffer to fill, or an empty tensor to allocate one.
 torch::Tensor kan_features(torch::Tensor x, torch::Tensor grid, torch::Tensor gate, int64_t order,
-                           bool uniform, bool clamp) {
+                           bool uniform, bool clamp, torch::Tensor out) {
   check(x, grid, order);
   check_gate(x, gate);
   const bool has_base = gate.dim() == 2;  // an empty 1-D tensor means no base plane
   const int64_t rows = x.size(0), in = x.size(1), m = grid.size(1);
   const int64_t width = m - order - 1 + (has_base ? 1 : 0);
-  auto out = torch::empty({rows, width * in}, x.options());
+  if (out.numel() == 0) {
+    out = torch::empty({rows, width * in}, x.options());
+  } else {
+    TORCH_CHECK(out.is_contiguous() && out.numel() == rows * width * in &&
+                    out.scalar_type() == x.scalar_type(),
+                "kan_features: out must be a contiguous (rows, width * in) buffer");
+  }
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "kan_features", [&] {
     features_impl<scalar_t>(x.data_ptr<scalar_t>(), grid.data_ptr<scalar_t>(),
                             has_base ? gate.data_ptr<scalar_t>() : nullptr,
@@ -582,11 +591,20 @@ static void check_weights(const torch::Tensor& base, const torch::Tensor& spline
 }
 
 // base, scaler: (out, in) or empty 1-D tensors for none.
-torch::Tensor kan_pack_weight(torch::Tensor base, torch::Tensor spline, torch::Tensor scaler) {
+// out: a contiguous (out, width * in) buffer to fill, or an empty tensor to allocate one.
+torch::Tensor kan_pack_weight(torch::Tensor base, torch::Tensor spline, torch::Tensor scaler,
+                              torch::Tensor out) {
   check_weights(base, spline, scaler);
   const bool has_base = base.dim() == 2, has_scaler = scaler.dim() == 2;
   const int64_t rows = spline.size(0), in = spline.size(1), n = spline.size(2);
-  auto out = torch::empty({rows, (n + (has_base ? 1 : 0)) * in}, spline.options());
+  const int64_t numel = rows * (n + (has_base ? 1 : 0)) * in;
+  if (out.numel() == 0) {
+    out = torch::empty({rows, (n + (has_base ? 1 : 0)) * in}, spline.options());
+  } else {
+    TORCH_CHECK(out.is_contiguous() && out.numel() == numel &&
+                    out.scalar_type() == spline.scalar_type(),
+                "kan_pack_weight: out must be a contiguous (out, width * in) buffer");
+  }
   AT_DISPATCH_FLOATING_TYPES(spline.scalar_type(), "kan_pack_weight", [&] {
     pack_impl<scalar_t>(has_base ? base.data_ptr<scalar_t>() : nullptr,
                         spline.data_ptr<scalar_t>(),

@@ -1,8 +1,9 @@
 """Graph Kolmogorov-Arnold layers."""
 
+from graphkan.nn._workspace import release_workspace
 from graphkan.nn.graph_kan_conv import GraphKANConv
 from graphkan.nn.grn import GRN
 from graphkan.nn.kan_linear import KANLinear
 from graphkan.nn.spectral_modulation import SpectralModulation
 
-__all__ = ["KANLinear", "SpectralModulation", "GraphKANConv", "GRN"]
+__all__ = ["KANLinear", "SpectralModulation", "GraphKANConv", "GRN", "release_workspace"]

@@ -4,9 +4,15 @@ Per input the layer's features are ``[b(x), B_0(x), ..., B_{n-1}(x)]`` (the base
 only when the base activation is SiLU and is fused here) and the layer is one matrix
 product of that block with the weights, the same product as ``nn.Linear(9 * in, out)``
 at grid 5, order 3. Forward builds the block, multiplies and frees it: only ``x`` is
-saved. Backward rebuilds the block for the weight gradient, frees it, and maps the
-feature gradient back to ``x`` through the basis derivative. The block comes from the
+saved. Backward maps the block's gradient back to ``x`` through the basis derivative and
+rebuilds the block over that gradient for the weight gradient. The block comes from the
 fused C++ kernels when they are built (:mod:`graphkan._kernels`), else from torch ops.
+
+The block is planar: row ``r`` holds ``width`` planes of ``in`` values, plane ``i``
+being feature ``i`` of every input, so the kernels write whole vectors; the packed
+weight follows the same layout. Large inputs go through in tiles of rows that reuse one
+buffer: the block never exists whole, each tile is still in cache when its product
+reads it, and no fresh memory has to be mapped (and zeroed by the kernel) per tile.
 """
 
 from __future__ import annotations
@@ -19,10 +25,25 @@ from torch import Tensor
 
 from graphkan import _kernels
 from graphkan.functional.bspline import basis_and_derivative
+from graphkan.nn._workspace import scratch
+
+# Rows per tile: tiles of about this many block elements (4 MiB of float32) stay in the
+# cache between the kernel that writes them and the product that reads them, while the
+# products keep their full speed down to about a hundred rows. Measured on a 2-core Xeon
+# (AVX-512) at 1024 and 16384 rows x 240 inputs: 1M elements beat 8M, on par with 0.5M.
+TILE_ELEMENTS = 1 << 20
+MIN_TILE_ROWS = 64
 
 
 def _use_kernels(x: Tensor, order: int) -> bool:
     return x.device.type == "cpu" and order <= 7 and _kernels.available()
+
+
+def _tile_rows(rows: int, block_width: int) -> int:
+    """Rows per tile: at most the budget, split evenly (no small leftover tile)."""
+    budget = max(MIN_TILE_ROWS, TILE_ELEMENTS // max(block_width, 1))
+    tiles = max(1, -(-rows // budget))
+    return max(1, -(-rows // tiles))
 
 
 def _clamped(x: Tensor, grid: Tensor, order: int) -> Tensor:
@@ -40,11 +61,28 @@ def _gate(x: Tensor, base: bool) -> Tensor:
     return torch.sigmoid(x) if base else x.new_empty(0)
 
 
-def features(x: Tensor, grid: Tensor, order: int, uniform: bool, base: bool, clamp: bool) -> Tensor:
+def features(
+    x: Tensor,
+    grid: Tensor,
+    order: int,
+    uniform: bool,
+    base: bool,
+    clamp: bool,
+    out: Tensor | None = None,
+) -> Tensor:
     """The planar feature block of ``x`` (rows, in) as ``(rows, width * in)``: plane 0 is
-    ``silu(x)`` when ``base``, the next ``n`` planes are ``B_0(x), ..., B_{n-1}(x)``."""
+    ``silu(x)`` when ``base``, the next ``n`` planes are ``B_0(x), ..., B_{n-1}(x)``.
+    ``out``, a contiguous buffer of that shape, is filled when given (and returned)."""
     if _use_kernels(x, order):
-        return _kernels.kan_features(x, grid, _gate(x, base), order, uniform, clamp)
+        gate = _gate(x, base)
+        module = _kernels.eager_module()
+        if module is not None:  # direct call: no custom-op dispatch for small layers
+            buffer = x.new_empty(0) if out is None else out
+            return module.kan_features(x.contiguous(), grid, gate, order, uniform, clamp, buffer)
+        block = _kernels.kan_features(x, grid, gate, order, uniform, clamp)
+        return block if out is None else out.copy_(block)
+    if out is not None:
+        return out.copy_(features(x, grid, order, uniform, base, clamp))
     spline_in = _clamped(x, grid, order) if clamp else x
     basis, _ = basis_and_derivative(spline_in, grid, order, uniform=uniform)
     planes = basis.transpose(1, 2)  # (rows, n, in)
@@ -67,9 +105,16 @@ def features_grad_x(
     ``write_block`` (the kernels write it over ``grad``, which must then be a temporary)."""
     if _use_kernels(x, order):
         grad = grad.contiguous()
-        grad_x = _kernels.kan_features_grad_x(
-            x, grid, grad, _gate(x, base), order, uniform, clamp, write_block
-        )
+        gate = _gate(x, base)
+        module = _kernels.eager_module()
+        if module is not None:
+            grad_x = module.kan_features_grad_x(
+                x.contiguous(), grid, grad, gate, order, uniform, clamp, write_block
+            )
+        else:
+            grad_x = _kernels.kan_features_grad_x(
+                x, grid, grad, gate, order, uniform, clamp, write_block
+            )
         return grad_x, (grad if write_block else None)
     rows, in_features = x.shape
     planes = grad.view(rows, -1, in_features)
@@ -94,11 +139,17 @@ def _packed_weight(
     """``[w_b | w_s c]`` in the planar layout of the block, as ``(out, width * in)``."""
     if _use_kernels(spline_weight, 0):
         none = spline_weight.new_empty(0)
-        return _kernels.kan_pack_weight(
-            none if base_weight is None else base_weight,
-            spline_weight,
-            none if spline_scaler is None else spline_scaler,
+        args = (
+            none if base_weight is None else base_weight.contiguous(),
+            spline_weight.contiguous(),
+            none if spline_scaler is None else spline_scaler.contiguous(),
         )
+        module = _kernels.eager_module()
+        if module is None:
+            return _kernels.kan_pack_weight(*args)
+        out_features, in_features, num_bases = spline_weight.shape
+        shape = (out_features, (num_bases + int(base_weight is not None)) * in_features)
+        return module.kan_pack_weight(*args, scratch("weight", shape, spline_weight))
     out_features, in_features, num_bases = spline_weight.shape
     offset = 0 if base_weight is None else 1
     weight = spline_weight.new_empty(out_features, offset + num_bases, in_features)
@@ -122,9 +173,17 @@ def _unpacked_grad(
     has_base = base_weight is not None
     if _use_kernels(spline_weight, 0):
         none = spline_weight.new_empty(0)
-        scaler = none if spline_scaler is None else spline_scaler
-        grad_base, grad_spline, grad_scaler = _kernels.kan_unpack_grad(
-            grad_weight, spline_weight, scaler, has_base, True, True, True
+        scaler = none if spline_scaler is None else spline_scaler.contiguous()
+        module = _kernels.eager_module()
+        unpack = module.kan_unpack_grad if module is not None else _kernels.kan_unpack_grad
+        grad_base, grad_spline, grad_scaler = unpack(
+            grad_weight.contiguous(),
+            spline_weight.contiguous(),
+            scaler,
+            has_base,
+            True,
+            True,
+            True,
         )
         return (
             grad_base if has_base else None,
@@ -139,6 +198,61 @@ def _unpacked_grad(
         return grad_base, grad_splines.contiguous(), None
     grad_spline = torch.mul(grad_splines, spline_scaler.unsqueeze(-1))
     return grad_base, grad_spline, torch.linalg.vecdot(grad_splines, spline_weight)
+
+
+def _linear(
+    block: Tensor, weight: Tensor, bias: Tensor | None, out: Tensor | None = None
+) -> Tensor:
+    if bias is None:
+        return torch.mm(block, weight.t(), out=out)
+    return torch.addmm(bias, block, weight.t(), out=out)
+
+
+def _backward_tiles(
+    x: Tensor,
+    grid: Tensor,
+    grad_out: Tensor,
+    weights: list[Tensor],
+    options: tuple[int, bool, bool, bool],
+    need_x: bool,
+    need_weight: bool,
+) -> tuple[Tensor | None, Tensor | None]:
+    """``dL/dx`` and ``dL/dW`` (packed), tile by tile of rows through one buffer. The
+    packed weight comes in a list that this function empties, so that it is freed as soon
+    as the last tile's block gradient exists."""
+    weight = weights.pop()
+    rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1))
+    buffer = scratch("block", (tile, weight.size(1)), x)
+    grad_x = x.new_empty(x.shape) if need_x and rows > tile else None
+    grad_weight = None
+    for start in range(0, max(rows, 1), tile):
+        stop = min(start + tile, rows)
+        x_tile, grad_tile = x[start:stop], grad_out[start:stop]
+        out = buffer[: stop - start]
+        if need_x:
+            # One pass reads dL/dblock for the input gradient and writes the block over it
+            # for the weight gradient: a single (rows, width * in) buffer.
+            grad_block = torch.mm(grad_tile, weight, out=out)
+            if stop >= rows:
+                del weight
+            grad_x_tile, block = features_grad_x(
+                x_tile, grid, grad_block, *options, write_block=need_weight
+            )
+            del grad_block
+            if grad_x is None:
+                grad_x = grad_x_tile
+            else:
+                grad_x[start:stop] = grad_x_tile
+        else:
+            block = features(x_tile, grid, *options, out=out)
+        if need_weight:
+            assert block is not None
+            if grad_weight is None:
+                grad_weight = grad_tile.t() @ block
+            else:
+                grad_weight.addmm_(grad_tile.t(), block)
+        del block
+    return grad_x, grad_weight
 
 
 class KANFunction(torch.autograd.Function):
@@ -164,13 +278,22 @@ class KANFunction(torch.autograd.Function):
         clamp: bool,
     ) -> Tensor:
         base = base_weight is not None
-        block = features(x, grid, order, uniform, base, clamp)
         weight = _packed_weight(base_weight, spline_weight, spline_scaler)
         ctx.save_for_backward(x, grid, base_weight, spline_weight, spline_scaler)
         ctx.options = (order, uniform, base, clamp)
-        if bias is None:
-            return block @ weight.t()
-        return torch.addmm(bias, block, weight.t())
+        rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1))
+        buffer = scratch("block", (tile, weight.size(1)), x)
+        if rows <= tile:
+            block = features(x, grid, order, uniform, base, clamp, buffer[:rows])
+            return _linear(block, weight, bias)
+        out = x.new_empty(rows, weight.size(0))
+        for start in range(0, rows, tile):
+            stop = min(start + tile, rows)
+            block = features(
+                x[start:stop], grid, order, uniform, base, clamp, buffer[: stop - start]
+            )
+            _linear(block, weight, bias, out=out[start:stop])
+        return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -182,28 +305,18 @@ class KANFunction(torch.autograd.Function):
         grad_out = grad_out.contiguous()
         if need_bias:
             grad_bias = grad_out.sum(0)
-        block = None
-        if need_x:
-            # One pass reads dL/dblock for the input gradient and writes the block over
-            # it for the weight gradient: a single (rows, width * in) buffer at a time.
-            weight = _packed_weight(base_weight, spline_weight, spline_scaler)
-            grad_block = grad_out @ weight
-            del weight
-            grad_x, block = features_grad_x(
-                x, grid, grad_block, *ctx.options, write_block=need_weight
+        if need_x or need_weight:
+            weights = [_packed_weight(base_weight, spline_weight, spline_scaler)]
+            grad_x, grad_weight = _backward_tiles(
+                x, grid, grad_out, weights, ctx.options, need_x, need_weight
             )
-            del grad_block
-        if need_weight:
-            if block is None:
-                block = features(x, grid, *ctx.options)
-            grad_weight = grad_out.t() @ block
-            del block
-            grad_base, grad_spline, grad_scaler = _unpacked_grad(
-                grad_weight, base_weight, spline_weight, spline_scaler
-            )
-            grad_base = grad_base if need_base else None
-            grad_spline = grad_spline if need_spline else None
-            grad_scaler = grad_scaler if need_scaler else None
+            if grad_weight is not None:
+                grad_base, grad_spline, grad_scaler = _unpacked_grad(
+                    grad_weight, base_weight, spline_weight, spline_scaler
+                )
+                grad_base = grad_base if need_base else None
+                grad_spline = grad_spline if need_spline else None
+                grad_scaler = grad_scaler if need_scaler else None
         return (grad_x, None, grad_base, grad_spline, grad_scaler, grad_bias, None, None, None)
 
 
