@@ -60,6 +60,23 @@ def eager_module() -> ModuleType | None:
     return _module if _module is not None else _load()
 
 
+def release_workspace() -> None:
+    """Free the scratch buffers that the kernels keep between calls in the calling thread.
+
+    :class:`~graphkan.nn.KANLinear` on the CPU builds its feature block in tiles of rows
+    through one buffer per thread (at most 64 MiB; 4 MiB at the default tile size) and
+    packs its weights into another, both reused by the next call: torch has no caching
+    allocator on the CPU, and fresh memory costs a page fault per 4 KiB on first touch.
+    """
+    if _module is not None:
+        _module.release_workspace()
+
+
+def workspace_bytes() -> int:
+    """Bytes that the calling thread's scratch buffers hold."""
+    return int(_module.workspace_bytes()) if _module is not None else 0
+
+
 def available() -> bool:
     """Whether the fused kernels are built (builds them on the first eager call)."""
     if _module is not None:

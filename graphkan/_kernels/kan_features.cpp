@@ -273,6 +273,55 @@ inline __attribute__((always_inline)) Vec<T, L> cubic_chunk(
   return xv - xv;  // zero, or NaN where x is NaN or infinite
 }
 
+// Rows of fewer inputs than a vector has lanes (an input layer of 2 or 3 coordinates):
+// input by input, with the four non-zero cubics of each from their span, so that no lane
+// work is wasted. Same values as the vector path up to rounding.
+template <typename T, bool kGrad>
+void cubic_rows_narrow(const CubicGrid<T>& g, const T* x, const T* gate, T* block,
+                       const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n,
+                       bool clamp, bool write_block) {
+  const int64_t in = g.in, offset = gate != nullptr ? 1 : 0, width = n + offset;
+  const T nan = std::numeric_limits<T>::quiet_NaN();
+  for (int64_t r = begin; r < end; ++r) {
+    T* br = block + r * width * in;
+    const T* dr = kGrad ? grad + r * width * in : nullptr;
+    for (int64_t p = 0; p < in; ++p) {
+      const T xv = x[r * in + p];
+      const T s = gate != nullptr ? gate[r * in + p] : T(0);
+      T xc = xv;
+      if (clamp) xc = xc < g.lo[p] ? g.lo[p] : (xc > g.hi[p] ? g.hi[p] : xc);
+      T pos = (xc - g.t0[p]) * g.inv_h[p];
+      pos = pos > T(0) ? pos : T(0);  // also maps NaN to 0
+      pos = pos < g.last ? pos : g.last;
+      int64_t span = static_cast<int64_t>(pos);
+      span = span < static_cast<int64_t>(g.last) - 1 ? span : static_cast<int64_t>(g.last) - 1;
+      const T u = pos - T(span), v = T(1) - u;
+      const int64_t first = span - 3;  // B_first .. B_{first+3} are the non-zero ones
+      if (kGrad) {
+        const T slopes[4] = {-T(0.5) * v * v, u * (T(1.5) * u - T(2)),
+                             v * (T(2) - T(1.5) * v), T(0.5) * u * u};
+        T acc = T(0);
+        for (int q = 0; q < 4; ++q)
+          if (first + q >= 0 && first + q < n) acc += dr[(offset + first + q) * in + p] * slopes[q];
+        acc *= g.inv_h[p];
+        if (clamp && (xv < g.lo[p] || xv > g.hi[p])) acc = T(0);
+        if (gate != nullptr) acc += dr[p] * (s * (T(1) + xv * (T(1) - s)));
+        grad_x[r * in + p] = std::isnan(xv) ? nan : acc;
+      }
+      if (write_block) {
+        const T u2 = u * u, v2 = v * v;
+        const T values[4] = {v2 * v * T(1.0 / 6.0), u2 * (T(0.5) * u - T(1)) + T(2.0 / 3.0),
+                             v2 * (T(0.5) * v - T(1)) + T(2.0 / 3.0), u2 * u * T(1.0 / 6.0)};
+        if (gate != nullptr) br[p] = xv * s;
+        for (int64_t i = 0; i < n; ++i) br[(offset + i) * in + p] = std::isnan(xv) ? nan : T(0);
+        if (!std::isnan(xv))
+          for (int q = 0; q < 4; ++q)
+            if (first + q >= 0 && first + q < n) br[(offset + first + q) * in + p] = values[q];
+      }
+    }
+  }
+}
+
 // Rows [begin, end): the block (kGrad false) or the input gradient, optionally writing the
 // block over the gradient it has just read (the backward pass needs both, in that order).
 template <typename T, int L, bool kGrad>
@@ -353,6 +402,9 @@ template <typename T, bool kGrad>
 void cubic_dispatch(const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad,
                     T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp,
                     bool write_block) {
+  if (g.in < 8)
+    return cubic_rows_narrow<T, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                       write_block);
 #ifdef GRAPHKAN_X86
   const int level = isa_level();
   if (level == 2)
@@ -640,10 +692,158 @@ std::vector<torch::Tensor> kan_unpack_grad(torch::Tensor grad, torch::Tensor spl
   return {grad_base, grad_spline, grad_scaler};
 }
 
+// ---------------------------------------------------------------------------------------
+// The whole layer, forward and backward, for eager calls: the same steps as KANFunction in
+// graphkan/nn/_kan_function.py (which torch.compile and the torch fallback use), without
+// Python between them, which small layers notice. Tiles of rows go through scratch
+// buffers kept per thread: torch has no caching allocator on the CPU, so fresh buffers
+// would be mapped and zeroed by the operating system page by page on every call.
+namespace {
+
+constexpr int64_t kMaxKeptElements = int64_t(1) << 24;
+
+struct Workspace {
+  torch::Tensor block[2], weight[2];  // float, double
+};
+
+thread_local Workspace workspace;
+
+torch::Tensor scratch(torch::Tensor* slots, int64_t rows, int64_t cols,
+                      const torch::TensorOptions& options) {
+  const int64_t numel = rows * cols;
+  if (numel > kMaxKeptElements) return torch::empty({rows, cols}, options);
+  torch::Tensor& slot = slots[options.dtype() == torch::kDouble ? 1 : 0];
+  if (!slot.defined() || slot.numel() < numel) slot = torch::empty({numel}, options);
+  return slot.narrow(0, 0, numel).view({rows, cols});
+}
+
+int64_t tile_rows(int64_t rows, int64_t block_width, int64_t tile_elements, int64_t min_rows) {
+  const int64_t budget = std::max(min_rows, tile_elements / std::max<int64_t>(block_width, 1));
+  const int64_t tiles = std::max<int64_t>(1, (rows + budget - 1) / budget);
+  return std::max<int64_t>(1, (rows + tiles - 1) / tiles);
+}
+
+torch::Tensor packed_weight(const torch::Tensor& base, const torch::Tensor& spline,
+                            const torch::Tensor& scaler) {
+  const int64_t width = spline.size(2) + (base.dim() == 2 ? 1 : 0);
+  return kan_pack_weight(base, spline, scaler,
+                         scratch(workspace.weight, spline.size(0), width * spline.size(1),
+                                 spline.options()));
+}
+
+}  // namespace
+
+// base, scaler, bias: tensors or empty 1-D tensors for none.
+torch::Tensor kan_linear_forward(torch::Tensor x, torch::Tensor grid, torch::Tensor base,
+                                 torch::Tensor spline, torch::Tensor scaler, torch::Tensor bias,
+                                 int64_t order, bool uniform, bool clamp, int64_t tile_elements,
+                                 int64_t min_tile_rows) {
+  x = x.contiguous();
+  const torch::Tensor weight = packed_weight(base, spline.contiguous(), scaler);
+  const torch::Tensor gate = base.dim() == 2 ? torch::sigmoid(x) : torch::empty({0}, x.options());
+  const bool has_bias = bias.dim() == 1 && bias.numel() == spline.size(0) && spline.size(0) > 0;
+  const int64_t rows = x.size(0), cols = weight.size(1);
+  const int64_t tile = tile_rows(rows, cols, tile_elements, min_tile_rows);
+  torch::Tensor buffer = scratch(workspace.block, tile, cols, x.options());
+  const torch::Tensor weight_t = weight.t();
+  if (rows <= tile) {
+    torch::Tensor block = kan_features(x, grid, gate, order, uniform, clamp, buffer.narrow(0, 0, rows));
+    return has_bias ? torch::addmm(bias, block, weight_t) : torch::mm(block, weight_t);
+  }
+  torch::Tensor out = torch::empty({rows, weight.size(0)}, x.options());
+  for (int64_t start = 0; start < rows; start += tile) {
+    const int64_t count = std::min(tile, rows - start);
+    torch::Tensor block = kan_features(
+        x.narrow(0, start, count), grid,
+        gate.dim() == 2 ? gate.narrow(0, start, count) : gate, order, uniform, clamp,
+        buffer.narrow(0, 0, count));
+    torch::Tensor target = out.narrow(0, start, count);
+    if (has_bias)
+      torch::addmm_out(target, bias, block, weight_t);
+    else
+      torch::mm_out(target, block, weight_t);
+  }
+  return out;
+}
+
+// Gradients (x, base weight, spline weight, scaler, bias); an empty tensor for each one not
+// asked for or absent.
+std::vector<torch::Tensor> kan_linear_backward(torch::Tensor grad_out, torch::Tensor x,
+                                               torch::Tensor grid, torch::Tensor base,
+                                               torch::Tensor spline, torch::Tensor scaler,
+                                               int64_t order, bool uniform, bool clamp,
+                                               bool need_x, bool need_base, bool need_spline,
+                                               bool need_scaler, bool need_bias,
+                                               int64_t tile_elements, int64_t min_tile_rows) {
+  grad_out = grad_out.contiguous();
+  x = x.contiguous();
+  spline = spline.contiguous();
+  const auto empty = torch::empty({0}, x.options());
+  torch::Tensor grad_x = empty, grad_bias = empty;
+  if (need_bias) grad_bias = grad_out.sum(0);
+  const bool need_weight = need_base || need_spline || need_scaler;
+  if (!need_x && !need_weight) return {grad_x, empty, empty, empty, grad_bias};
+  torch::Tensor weight = packed_weight(base, spline, scaler);
+  const torch::Tensor gate = base.dim() == 2 ? torch::sigmoid(x) : empty;
+  const int64_t rows = x.size(0), cols = weight.size(1);
+  const int64_t tile = tile_rows(rows, cols, tile_elements, min_tile_rows);
+  torch::Tensor buffer = scratch(workspace.block, tile, cols, x.options());
+  if (need_x) grad_x = rows <= tile ? torch::Tensor() : torch::empty_like(x);
+  torch::Tensor grad_weight;
+  for (int64_t start = 0; start < std::max<int64_t>(rows, 1); start += tile) {
+    const int64_t count = std::min(tile, rows - start);
+    const torch::Tensor x_tile = x.narrow(0, start, count);
+    const torch::Tensor gate_tile = gate.dim() == 2 ? gate.narrow(0, start, count) : gate;
+    const torch::Tensor grad_tile = grad_out.narrow(0, start, count);
+    torch::Tensor block = buffer.narrow(0, 0, count);
+    if (need_x) {
+      // One pass reads dL/dblock for the input gradient and writes the block over it.
+      torch::mm_out(block, grad_tile, weight);
+      torch::Tensor grad_x_tile =
+          kan_features_grad_x(x_tile, grid, block, gate_tile, order, uniform, clamp, need_weight);
+      if (rows <= tile)
+        grad_x = grad_x_tile;
+      else
+        grad_x.narrow(0, start, count).copy_(grad_x_tile);
+    } else {
+      kan_features(x_tile, grid, gate_tile, order, uniform, clamp, block);
+    }
+    if (need_weight) {
+      if (!grad_weight.defined())
+        grad_weight = torch::mm(grad_tile.t(), block);
+      else
+        grad_weight.addmm_(grad_tile.t(), block);
+    }
+  }
+  torch::Tensor grad_base = empty, grad_spline = empty, grad_scaler = empty;
+  if (need_weight) {
+    auto grads = kan_unpack_grad(grad_weight, spline, scaler, base.dim() == 2, need_base,
+                                 need_spline, need_scaler);
+    grad_base = grads[0];
+    grad_spline = grads[1];
+    grad_scaler = grads[2];
+  }
+  return {grad_x, grad_base, grad_spline, grad_scaler, grad_bias};
+}
+
+void release_workspace() { workspace = Workspace(); }
+
+int64_t workspace_bytes() {
+  int64_t total = 0;
+  for (const torch::Tensor* slots : {workspace.block, workspace.weight})
+    for (int i = 0; i < 2; ++i)
+      if (slots[i].defined()) total += slots[i].numel() * slots[i].element_size();
+  return total;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("kan_features", &kan_features, "planar KAN feature block [silu(x), B(x)] (CPU)");
   m.def("kan_features_grad_x", &kan_features_grad_x,
         "d loss / d x from d loss / d block, optionally writing the block over the gradient");
   m.def("kan_pack_weight", &kan_pack_weight, "[w_b | w_s c] in the planar block layout");
   m.def("kan_unpack_grad", &kan_unpack_grad, "parameter gradients from the packed weight's");
+  m.def("kan_linear_forward", &kan_linear_forward, "KANLinear forward (eager, CPU)");
+  m.def("kan_linear_backward", &kan_linear_backward, "KANLinear backward (eager, CPU)");
+  m.def("release_workspace", &release_workspace, "free this thread's scratch buffers");
+  m.def("workspace_bytes", &workspace_bytes, "bytes held by this thread's scratch buffers");
 }

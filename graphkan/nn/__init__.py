@@ -1,6 +1,6 @@
 """Graph Kolmogorov-Arnold layers."""
 
-from graphkan.nn._workspace import release_workspace
+from graphkan._kernels import release_workspace
 from graphkan.nn.graph_kan_conv import GraphKANConv
 from graphkan.nn.grn import GRN
 from graphkan.nn.kan_linear import KANLinear

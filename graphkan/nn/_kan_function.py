@@ -25,7 +25,6 @@ from torch import Tensor
 
 from graphkan import _kernels
 from graphkan.functional.bspline import basis_and_derivative
-from graphkan.nn._workspace import scratch
 
 # Rows per tile: tiles of about this many block elements (4 MiB of float32) stay in the
 # cache between the kernel that writes them and the product that reads them, while the
@@ -147,9 +146,7 @@ def _packed_weight(
         module = _kernels.eager_module()
         if module is None:
             return _kernels.kan_pack_weight(*args)
-        out_features, in_features, num_bases = spline_weight.shape
-        shape = (out_features, (num_bases + int(base_weight is not None)) * in_features)
-        return module.kan_pack_weight(*args, scratch("weight", shape, spline_weight))
+        return module.kan_pack_weight(*args, none)
     out_features, in_features, num_bases = spline_weight.shape
     offset = 0 if base_weight is None else 1
     weight = spline_weight.new_empty(out_features, offset + num_bases, in_features)
@@ -222,7 +219,7 @@ def _backward_tiles(
     as the last tile's block gradient exists."""
     weight = weights.pop()
     rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1))
-    buffer = scratch("block", (tile, weight.size(1)), x)
+    buffer = x.new_empty(tile, weight.size(1))
     grad_x = x.new_empty(x.shape) if need_x and rows > tile else None
     grad_weight = None
     for start in range(0, max(rows, 1), tile):
@@ -278,15 +275,31 @@ class KANFunction(torch.autograd.Function):
         clamp: bool,
     ) -> Tensor:
         base = base_weight is not None
-        weight = _packed_weight(base_weight, spline_weight, spline_scaler)
         ctx.save_for_backward(x, grid, base_weight, spline_weight, spline_scaler)
         ctx.options = (order, uniform, base, clamp)
+        module = _kernels.eager_module() if _use_kernels(x, order) else None
+        ctx.eager = module is not None
+        if module is not None:  # the whole layer in C++ (see kan_features.cpp)
+            none = x.new_empty(0)
+            return module.kan_linear_forward(
+                x,
+                grid,
+                none if base_weight is None else base_weight,
+                spline_weight,
+                none if spline_scaler is None else spline_scaler,
+                none if bias is None else bias,
+                order,
+                uniform,
+                clamp,
+                TILE_ELEMENTS,
+                MIN_TILE_ROWS,
+            )
+        weight = _packed_weight(base_weight, spline_weight, spline_scaler)
         rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1))
-        buffer = scratch("block", (tile, weight.size(1)), x)
         if rows <= tile:
-            block = features(x, grid, order, uniform, base, clamp, buffer[:rows])
-            return _linear(block, weight, bias)
+            return _linear(features(x, grid, order, uniform, base, clamp), weight, bias)
         out = x.new_empty(rows, weight.size(0))
+        buffer = x.new_empty(tile, weight.size(1))
         for start in range(0, rows, tile):
             stop = min(start + tile, rows)
             block = features(
@@ -302,6 +315,31 @@ class KANFunction(torch.autograd.Function):
         need_x, _, need_base, need_spline, need_scaler, need_bias = ctx.needs_input_grad[:6]
         need_weight = need_base or need_spline or need_scaler
         grad_x = grad_base = grad_spline = grad_scaler = grad_bias = None
+        if ctx.eager:
+            module = _kernels.eager_module()
+            none = x.new_empty(0)
+            grads = module.kan_linear_backward(
+                grad_out,
+                x,
+                grid,
+                none if base_weight is None else base_weight,
+                spline_weight,
+                none if spline_scaler is None else spline_scaler,
+                *ctx.options[:2],
+                ctx.options[3],
+                need_x,
+                need_base,
+                need_spline,
+                need_scaler,
+                need_bias,
+                TILE_ELEMENTS,
+                MIN_TILE_ROWS,
+            )
+            wanted = (need_x, need_base, need_spline, need_scaler, need_bias)
+            grad_x, grad_base, grad_spline, grad_scaler, grad_bias = (
+                grad if need else None for grad, need in zip(grads, wanted, strict=True)
+            )
+            return (grad_x, None, grad_base, grad_spline, grad_scaler, grad_bias, None, None, None)
         grad_out = grad_out.contiguous()
         if need_bias:
             grad_bias = grad_out.sum(0)
