@@ -207,3 +207,128 @@ def _(grad, spline_weight, spline_scaler, has_base, need_base, need_spline, need
         if spline_scaler.dim() == 2 and need_scaler
         else empty,
     )
+
+
+@torch.library.custom_op("graphkan::kan_linear_forward", mutates_args=())
+def kan_linear_forward(
+    x: torch.Tensor,
+    grid: torch.Tensor,
+    base_weight: torch.Tensor,
+    spline_weight: torch.Tensor,
+    spline_scaler: torch.Tensor,
+    bias: torch.Tensor,
+    order: int,
+    uniform: bool,
+    clamp: bool,
+    tile_elements: int,
+    min_tile_rows: int,
+) -> torch.Tensor:
+    """The whole KANLinear forward (SiLU plane when ``base_weight`` is (out, in); empty
+    tensors for an absent base weight, scaler or bias): ``(rows, in) -> (rows, out)``."""
+    module = _load()
+    assert module is not None, "graphkan kernels are not available"
+    return module.kan_linear_forward(
+        x,
+        grid,
+        base_weight,
+        spline_weight,
+        spline_scaler,
+        bias,
+        order,
+        uniform,
+        clamp,
+        tile_elements,
+        min_tile_rows,
+    )
+
+
+@kan_linear_forward.register_fake
+def _(
+    x,
+    grid,
+    base_weight,
+    spline_weight,
+    spline_scaler,
+    bias,
+    order,
+    uniform,
+    clamp,
+    tile_elements,
+    min_tile_rows,
+):
+    return x.new_empty(x.size(0), spline_weight.size(0))
+
+
+@torch.library.custom_op("graphkan::kan_linear_backward", mutates_args=())
+def kan_linear_backward(
+    grad_out: torch.Tensor,
+    x: torch.Tensor,
+    grid: torch.Tensor,
+    base_weight: torch.Tensor,
+    spline_weight: torch.Tensor,
+    spline_scaler: torch.Tensor,
+    order: int,
+    uniform: bool,
+    clamp: bool,
+    need_x: bool,
+    need_base: bool,
+    need_spline: bool,
+    need_scaler: bool,
+    need_bias: bool,
+    tile_elements: int,
+    min_tile_rows: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients ``(x, base_weight, spline_weight, spline_scaler, bias)`` of the layer; an
+    empty tensor for each one not asked for or absent."""
+    module = _load()
+    assert module is not None, "graphkan kernels are not available"
+    grads = module.kan_linear_backward(
+        grad_out,
+        x,
+        grid,
+        base_weight,
+        spline_weight,
+        spline_scaler,
+        order,
+        uniform,
+        clamp,
+        need_x,
+        need_base,
+        need_spline,
+        need_scaler,
+        need_bias,
+        tile_elements,
+        min_tile_rows,
+    )
+    return tuple(grads)
+
+
+@kan_linear_backward.register_fake
+def _(
+    grad_out,
+    x,
+    grid,
+    base_weight,
+    spline_weight,
+    spline_scaler,
+    order,
+    uniform,
+    clamp,
+    need_x,
+    need_base,
+    need_spline,
+    need_scaler,
+    need_bias,
+    tile_elements,
+    min_tile_rows,
+):
+    empty = x.new_empty(0)
+    out_features, in_features = spline_weight.shape[:2]
+    has_base, has_scaler = base_weight.dim() == 2, spline_scaler.dim() == 2
+    return (
+        torch.empty_like(x) if need_x else empty,
+        x.new_empty(out_features, in_features) if need_base and has_base else empty,
+        torch.empty_like(spline_weight) if need_spline else empty,
+        x.new_empty(out_features, in_features) if need_scaler and has_scaler else empty,
+        x.new_empty(out_features) if need_bias else empty,
+    )

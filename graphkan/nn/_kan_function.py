@@ -147,17 +147,11 @@ def _packed_weight(
         if module is None:
             return _kernels.kan_pack_weight(*args)
         return module.kan_pack_weight(*args, none)
-    out_features, in_features, num_bases = spline_weight.shape
-    offset = 0 if base_weight is None else 1
-    weight = spline_weight.new_empty(out_features, offset + num_bases, in_features)
+    splines = spline_weight if spline_scaler is None else spline_weight * spline_scaler[..., None]
+    planes = splines.transpose(1, 2)  # (out, n, in)
     if base_weight is not None:
-        weight[:, 0].copy_(base_weight)
-    splines = weight[:, offset:].transpose(1, 2)  # (out, in, n) view into the planes
-    if spline_scaler is None:
-        splines.copy_(spline_weight)
-    else:
-        torch.mul(spline_weight, spline_scaler.unsqueeze(-1), out=splines)
-    return weight.view(out_features, -1)
+        planes = torch.cat([base_weight.unsqueeze(1), planes], dim=1)
+    return planes.reshape(spline_weight.size(0), -1)
 
 
 def _unpacked_grad(
@@ -277,11 +271,12 @@ class KANFunction(torch.autograd.Function):
         base = base_weight is not None
         ctx.save_for_backward(x, grid, base_weight, spline_weight, spline_scaler)
         ctx.options = (order, uniform, base, clamp)
-        module = _kernels.eager_module() if _use_kernels(x, order) else None
-        ctx.eager = module is not None
-        if module is not None:  # the whole layer in C++ (see kan_features.cpp)
+        ctx.eager = _use_kernels(x, order)
+        if ctx.eager:  # the whole layer in C++ (see kan_features.cpp)
+            module = _kernels.eager_module()  # called directly unless compiling
             none = x.new_empty(0)
-            return module.kan_linear_forward(
+            forward = _kernels.kan_linear_forward if module is None else module.kan_linear_forward
+            return forward(
                 x,
                 grid,
                 none if base_weight is None else base_weight,
@@ -318,7 +313,10 @@ class KANFunction(torch.autograd.Function):
         if ctx.eager:
             module = _kernels.eager_module()
             none = x.new_empty(0)
-            grads = module.kan_linear_backward(
+            backward = (
+                _kernels.kan_linear_backward if module is None else module.kan_linear_backward
+            )
+            grads = backward(
                 grad_out,
                 x,
                 grid,
