@@ -159,3 +159,90 @@ def test_fast_path_float32_is_close_to_float64():
     approximate = layer.float()(x.float()).double()
     error = ((approximate - exact).abs().max() / exact.abs().max()).item()
     assert error < 1e-5
+
+
+def test_workspace_is_kept_bounded_and_released():
+    from graphkan.nn import release_workspace
+
+    torch.manual_seed(0)
+    layer = KANLinear(24, 5)
+    x = torch.randn(300, 24, requires_grad=True)
+    release_workspace()
+    assert _kernels.workspace_bytes() == 0
+    first = layer(x)
+    first.sum().backward()
+    kept = _kernels.workspace_bytes()
+    block_bytes = 300 * 9 * 24 * 4  # one tile: all rows fit
+    weight_bytes = 5 * 9 * 24 * 4
+    assert kept == block_bytes + weight_bytes
+    release_workspace()
+    assert _kernels.workspace_bytes() == 0
+    torch.testing.assert_close(layer(x), first, rtol=0, atol=0)
+
+
+def test_threads_do_not_share_scratch_buffers():
+    """Each thread has its own buffers: concurrent calls give the serial results."""
+    import threading
+
+    torch.manual_seed(0)
+    layer = KANLinear(32, 16)
+    inputs = [torch.randn(400, 32) for _ in range(4)]
+    with torch.no_grad():
+        expected = [layer(x) for x in inputs]
+    results = [None] * len(inputs)
+
+    def work(index):
+        with torch.no_grad():
+            for _ in range(20):
+                results[index] = layer(inputs[index])
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(inputs))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for got, want in zip(results, expected, strict=True):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+
+
+@pytest.fixture(params=[2, 1, 0], ids=["avx512", "avx2", "baseline"])
+def isa(request):
+    """Run on each compiled vector variant this CPU can execute."""
+    module = _kernels.eager_module()
+    level = module.set_isa(request.param)
+    try:
+        if level != request.param:
+            pytest.skip(f"this CPU cannot run vector variant {request.param}")
+        yield level
+    finally:
+        module.set_isa(-1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("in_features", [8, 21, 40])
+def test_every_vector_variant_matches_the_torch_path(isa, in_features, dtype):
+    generator = torch.Generator().manual_seed(in_features)
+    grid = make_grid(in_features, 5, 3, (-1.0, 1.0), dtype=dtype)
+    x = awkward_inputs(9, in_features, grid, generator)
+    x[3, 5] = float("nan")
+    eps = 1e-12 if dtype == torch.float64 else 2e-6
+    for clamp in (False, True):
+        args = (x, grid, 3, True, True, clamp)
+        block = _kan_function.features(*args)
+        expected = torch_path(_kan_function.features, *args)
+        nan = torch.isnan(x).repeat(1, 9)
+        torch.testing.assert_close(block[~nan], expected[~nan], atol=eps, rtol=0)
+        grad = torch.randn(block.shape, generator=generator, dtype=dtype)
+        grad_x, written = _kan_function.features_grad_x(
+            x, grid, grad.clone(), 3, True, True, clamp, write_block=True
+        )
+        expected_grad_x, _ = torch_path(
+            _kan_function.features_grad_x, x, grid, grad, 3, True, True, clamp
+        )
+        finite = ~torch.isnan(x)
+        scale = expected_grad_x[finite].abs().max().item()
+        torch.testing.assert_close(
+            grad_x[finite], expected_grad_x[finite], atol=eps * scale, rtol=0
+        )
+        assert torch.isnan(grad_x[3, 5]) and torch.isnan(written.view(9, 9, -1)[3, 1:, 5]).all()
+        torch.testing.assert_close(written[~nan], expected[~nan], atol=eps, rtol=0)

@@ -7,6 +7,7 @@
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
+#include <atomic>
 #include <cmath>
 #include <limits>
 #include <vector>
@@ -389,14 +390,25 @@ __attribute__((target("avx512f,avx512vl,avx512dq,avx2,fma"), noinline)) void cub
                                        write_block);
 }
 
-inline int isa_level() {  // 2: AVX-512, 1: AVX2 + FMA, 0: baseline
-  static const int level = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
-                                   __builtin_cpu_supports("avx512dq")
-                               ? 2
-                               : (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") ? 1 : 0);
+int supported_isa() {  // 2: AVX-512, 1: AVX2 + FMA, 0: baseline
+  static const int level =
+      __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
+              __builtin_cpu_supports("avx512dq")
+          ? 2
+          : (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") ? 1 : 0);
   return level;
 }
+#else
+int supported_isa() { return 0; }
 #endif
+
+// The variant in use: the best the CPU supports unless lowered (tests run every variant).
+std::atomic<int> isa_in_use{-1};
+
+int isa_level() {
+  const int level = isa_in_use.load(std::memory_order_relaxed);
+  return level >= 0 ? level : supported_isa();
+}
 
 template <typename T, bool kGrad>
 void cubic_dispatch(const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad,
@@ -828,6 +840,13 @@ std::vector<torch::Tensor> kan_linear_backward(torch::Tensor grad_out, torch::Te
 
 void release_workspace() { workspace = Workspace(); }
 
+// Use at most this vector variant (2: AVX-512, 1: AVX2 + FMA, 0: baseline; -1: the best
+// available); returns the variant now in use.
+int64_t set_isa(int64_t level) {
+  isa_in_use.store(level < 0 ? -1 : static_cast<int>(std::min<int64_t>(level, supported_isa())));
+  return isa_level();
+}
+
 int64_t workspace_bytes() {
   int64_t total = 0;
   for (const torch::Tensor* slots : {workspace.block, workspace.weight})
@@ -845,5 +864,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("kan_linear_forward", &kan_linear_forward, "KANLinear forward (eager, CPU)");
   m.def("kan_linear_backward", &kan_linear_backward, "KANLinear backward (eager, CPU)");
   m.def("release_workspace", &release_workspace, "free this thread's scratch buffers");
+  m.def("set_isa", &set_isa, "use at most this vector variant (2 AVX-512, 1 AVX2, 0 baseline)");
   m.def("workspace_bytes", &workspace_bytes, "bytes held by this thread's scratch buffers");
 }

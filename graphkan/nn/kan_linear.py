@@ -35,7 +35,9 @@ class KANLinear(torch.nn.Module):
     product as ``nn.Linear((G + k + 1) * in, out)``; other base activations add a second,
     small product. The basis comes from an exact local Cox--de Boor scheme (fused C++
     kernels, built on first use, or torch operations, see :mod:`graphkan._kernels`) and
-    is rebuilt in the backward pass, so only :math:`x` is kept for it.
+    is rebuilt in the backward pass, so only :math:`x` is kept for it. On the CPU the
+    block is built in tiles of rows through a per-thread scratch buffer that the next
+    call reuses (see :func:`graphkan.nn.release_workspace`).
 
     Parameters (the layout of efficient-kan and its descendants): ``base_weight``
     :math:`(out, in)`, ``spline_weight`` :math:`c` :math:`(out, in, G + k)`,
