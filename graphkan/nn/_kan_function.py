@@ -11,8 +11,11 @@ fused C++ kernels when they are built (:mod:`graphkan._kernels`), else from torc
 The block is planar: row ``r`` holds ``width`` planes of ``in`` values, plane ``i``
 being feature ``i`` of every input, so the kernels write whole vectors; the packed
 weight follows the same layout. Large inputs go through in tiles of rows that reuse one
-buffer: the block never exists whole, each tile is still in cache when its product
-reads it, and no fresh memory has to be mapped (and zeroed by the kernel) per tile.
+buffer: the block never exists whole and each tile is still in cache when its product
+reads it. On the CPU with the kernels built, the whole forward and backward run in C++
+(``kan_linear_forward`` / ``kan_linear_backward``, which also keep that buffer between
+calls); the Python code below is the same algorithm for other devices, for the torch
+fallback, and the reference the tests compare the kernels with.
 """
 
 from __future__ import annotations
