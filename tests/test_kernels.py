@@ -1,7 +1,8 @@
 """The fused C++ kernels against the plain torch path and scipy, at every shape class.
 
-The vectorised cubic path handles inputs in groups of eight, with a partial group at the
-end of each row; the general path covers other orders and non-uniform grids. Both must
+The vectorised cubic path handles inputs in groups of 16 (AVX-512) or 8 lanes, with a
+partial group at the end of each row, rows of fewer than 8 inputs go input by input, and
+the general path covers other orders and non-uniform grids. Both must
 give the torch implementation's block and input gradient for any row width, any grid size,
 with and without the SiLU plane, clamped or not, at knots, outside the grid and for NaN/inf.
 """
@@ -23,14 +24,24 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def torch_path(monkeypatch_fn, *args, **kwargs):
-    """Run ``monkeypatch_fn`` with the kernels switched off."""
-    original = _kan_function._use_kernels
-    _kan_function._use_kernels = lambda x, order: False
-    try:
-        return monkeypatch_fn(*args, **kwargs)
-    finally:
-        _kan_function._use_kernels = original
+def _gate(x: torch.Tensor, base: bool) -> torch.Tensor:
+    return torch.sigmoid(x) if base else x.new_empty(0)
+
+
+def kernel_features(x, grid, order, uniform, base, clamp):
+    """The C++ block pass; ``_kan_function.features`` is the torch reference."""
+    module = _kernels.eager_module()
+    return module.kan_features(x, grid, _gate(x, base), order, uniform, clamp, x.new_empty(0))
+
+
+def kernel_grad_x(x, grid, grad, order, uniform, base, clamp, write_block=False):
+    """The C++ backward pass: ``(dL/dx, the block written over grad or None)``."""
+    module = _kernels.eager_module()
+    grad = grad.contiguous()
+    grad_x = module.kan_features_grad_x(
+        x, grid, grad, _gate(x, base), order, uniform, clamp, write_block
+    )
+    return grad_x, (grad if write_block else None)
 
 
 def awkward_inputs(rows: int, in_features: int, grid: torch.Tensor, generator) -> torch.Tensor:
@@ -77,20 +88,18 @@ def test_block_and_input_gradient_match_the_torch_path(case, clamp, base, dtype)
     args = (x, grid, order, uniform, base, clamp)
     # Sums of products cancel: the absolute tolerance is relative to the result's scale.
     eps = 1e-12 if dtype == torch.float64 else 2e-6
-    block = _kan_function.features(*args)
-    expected_block = torch_path(_kan_function.features, *args)
+    block = kernel_features(*args)
+    expected_block = _kan_function.features(*args)
     torch.testing.assert_close(block, expected_block, atol=eps, rtol=0)
     grad = torch.randn(block.shape, generator=generator, dtype=dtype)
-    grad_x, written = _kan_function.features_grad_x(
+    grad_x, written = kernel_grad_x(
         x, grid, grad.clone(), order, uniform, base, clamp, write_block=True
     )
-    expected_grad_x, _ = torch_path(
-        _kan_function.features_grad_x, x, grid, grad, order, uniform, base, clamp
-    )
+    expected_grad_x, _ = _kan_function.features_grad_x(x, grid, grad, order, uniform, base, clamp)
     scale = expected_grad_x.abs().max().item()
     torch.testing.assert_close(grad_x, expected_grad_x, atol=eps * scale, rtol=0)
     torch.testing.assert_close(written, expected_block, atol=eps, rtol=0)
-    only_grad, untouched = _kan_function.features_grad_x(x, grid, grad, order, uniform, base, clamp)
+    only_grad, untouched = kernel_grad_x(x, grid, grad, order, uniform, base, clamp)
     torch.testing.assert_close(only_grad, expected_grad_x, atol=eps * scale, rtol=0)
     assert untouched is None
 
@@ -107,7 +116,7 @@ def test_cubic_fast_path_equals_scipy(rows, in_features, grid_size, seed):
     generator = torch.Generator().manual_seed(seed)
     grid = make_grid(in_features, grid_size, 3, (-2.0, 3.0), dtype=torch.float64)
     x = awkward_inputs(rows, in_features, grid, generator)
-    block = _kan_function.features(x, grid, 3, True, True, False)
+    block = kernel_features(x, grid, 3, True, True, False)
     planes = block.view(rows, -1, in_features).numpy()
     xs = x.numpy()
     np.testing.assert_allclose(planes[:, 0], xs / (1 + np.exp(-xs)), rtol=1e-14, atol=1e-15)
@@ -125,8 +134,8 @@ def test_non_finite_inputs_in_full_and_partial_groups():
     x[1, 17] = float("nan")  # in the partial group at the end of the row
     x[2, 5] = float("inf")
     x[2, 6] = -float("inf")
-    block = _kan_function.features(x, grid, 3, True, True, False).view(3, -1, 19)
-    expected = torch_path(_kan_function.features, x, grid, 3, True, True, False).view(3, -1, 19)
+    block = kernel_features(x, grid, 3, True, True, False).view(3, -1, 19)
+    expected = _kan_function.features(x, grid, 3, True, True, False).view(3, -1, 19)
     nan = torch.isnan(x).unsqueeze(1).expand_as(block)
     torch.testing.assert_close(block[~nan], expected[~nan], equal_nan=True)  # silu(-inf) = nan
     # A NaN input poisons its features on both paths (the kernels: every spline plane).
@@ -135,7 +144,7 @@ def test_non_finite_inputs_in_full_and_partial_groups():
     assert (block[2, 1:, 5:7] == 0).all()  # beyond the grid every spline vanishes
     finite = torch.isfinite(x)
     grad = torch.randn(block.shape)
-    grad_x, _ = _kan_function.features_grad_x(x, grid, grad.view(3, -1), 3, True, True, False)
+    grad_x, _ = kernel_grad_x(x, grid, grad.view(3, -1), 3, True, True, False)
     assert torch.isnan(grad_x[~torch.isfinite(x) & torch.isnan(x)]).all()
     assert torch.isfinite(grad_x[finite]).all()
 
@@ -228,17 +237,15 @@ def test_every_vector_variant_matches_the_torch_path(isa, in_features, dtype):
     eps = 1e-12 if dtype == torch.float64 else 2e-6
     for clamp in (False, True):
         args = (x, grid, 3, True, True, clamp)
-        block = _kan_function.features(*args)
-        expected = torch_path(_kan_function.features, *args)
+        block = kernel_features(*args)
+        expected = _kan_function.features(*args)
         nan = torch.isnan(x).repeat(1, 9)
         torch.testing.assert_close(block[~nan], expected[~nan], atol=eps, rtol=0)
         grad = torch.randn(block.shape, generator=generator, dtype=dtype)
-        grad_x, written = _kan_function.features_grad_x(
+        grad_x, written = kernel_grad_x(
             x, grid, grad.clone(), 3, True, True, clamp, write_block=True
         )
-        expected_grad_x, _ = torch_path(
-            _kan_function.features_grad_x, x, grid, grad, 3, True, True, clamp
-        )
+        expected_grad_x, _ = _kan_function.features_grad_x(x, grid, grad, 3, True, True, clamp)
         finite = ~torch.isnan(x)
         scale = expected_grad_x[finite].abs().max().item()
         torch.testing.assert_close(

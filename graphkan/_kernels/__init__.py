@@ -1,12 +1,19 @@
 """Optional fused CPU kernels, compiled on first use with torch's C++ extension loader.
 
-The kernels build the KAN feature block ``[silu(x), B_0(x), ..., B_{n-1}(x)]`` in one
-pass (and its input gradient in another), which makes :class:`~graphkan.nn.KANLinear`
-little more than one matrix product. They need a C++ compiler and ``ninja`` (a
-dependency of graphkan); the build takes about a minute once per machine and is cached
-by torch (``TORCH_EXTENSIONS_DIR``). If they cannot be built, or
-``GRAPHKAN_DISABLE_KERNELS=1`` is set, graphkan computes the same values with plain
-torch operations (slower, identical to rounding). :func:`available` tells which applies.
+``kan_features.cpp`` runs :class:`~graphkan.nn.KANLinear`'s whole forward and backward
+on the CPU: a pass that writes the planar feature block ``[silu(x), B_0(x), ...,
+B_{n-1}(x)]``, a backward pass that turns the block's gradient into the input gradient and
+writes the block over it, the packing of the weights, and the products between, in tiles
+of rows through per-thread scratch buffers. The layer is then little more than its three
+matrix products. The kernels need a C++ compiler and ``ninja`` (a dependency of
+graphkan); the build takes under a minute once per machine and is cached by torch
+(``TORCH_EXTENSIONS_DIR``). If they cannot be built, or ``GRAPHKAN_DISABLE_KERNELS=1`` is
+set, graphkan computes the same values with plain torch operations (slower, identical to
+rounding). :func:`available` tells which applies.
+
+Eager calls go to the compiled module directly (:func:`eager_module`); the
+:mod:`torch.library` custom ops at the end of this file wrap the same two entry points for
+``torch.compile``.
 """
 
 from __future__ import annotations
@@ -53,8 +60,10 @@ def _load() -> ModuleType | None:
 def eager_module() -> ModuleType | None:
     """The compiled module itself, for eager calls: the :mod:`torch.library` wrappers below
     (which ``torch.compile`` needs) cost tens of microseconds per call, which small layers
-    notice. Its functions take contiguous tensors and ``kan_features`` an ``out`` buffer
-    (empty to allocate). ``None`` when the kernels are unavailable or while compiling."""
+    notice. Besides the two layer entry points it has the passes themselves
+    (``kan_features``, ``kan_features_grad_x``, ``kan_pack_weight``, ``kan_unpack_grad``,
+    which the tests compare with the torch reference) and ``set_isa``. ``None`` when the
+    kernels are unavailable or while compiling."""
     if torch.compiler.is_compiling():
         return None
     return _module if _module is not None else _load()
@@ -92,123 +101,6 @@ def unavailable_reason() -> str | None:
     """Why the kernels are not used, or ``None`` when they are."""
     _load()
     return _failed
-
-
-@torch.library.custom_op("graphkan::kan_features", mutates_args=())
-def kan_features(
-    x: torch.Tensor, grid: torch.Tensor, gate: torch.Tensor, order: int, uniform: bool, clamp: bool
-) -> torch.Tensor:
-    """The planar feature block of ``x`` (rows, in) as ``(rows, width * in)``: plane ``0``
-    is ``x * gate`` (SiLU when ``gate = sigmoid(x)``) when ``gate`` is (rows, in), plane
-    ``1 + i`` (or ``i`` when ``gate`` is an empty tensor) is ``B_i(x)``."""
-    module = _load()
-    assert module is not None, "graphkan kernels are not available"
-    return module.kan_features(
-        x.contiguous(), grid.contiguous(), gate.contiguous(), order, uniform, clamp, x.new_empty(0)
-    )
-
-
-@kan_features.register_fake
-def _(x, grid, gate, order, uniform, clamp):
-    width = grid.size(1) - order - 1 + int(gate.dim() == 2)
-    return x.new_empty(x.size(0), width * x.size(1))
-
-
-@torch.library.custom_op("graphkan::kan_features_grad_x", mutates_args=("grad",))
-def kan_features_grad_x(
-    x: torch.Tensor,
-    grid: torch.Tensor,
-    grad: torch.Tensor,
-    gate: torch.Tensor,
-    order: int,
-    uniform: bool,
-    clamp: bool,
-    write_block: bool,
-) -> torch.Tensor:
-    """``dL/dx`` (rows, in) from ``dL/dblock`` (rows, width * in, contiguous); ``gate`` as
-    in :func:`kan_features`. With ``write_block`` the block of ``x`` then overwrites
-    ``grad`` in place (backward needs both, and this saves a second buffer and pass)."""
-    module = _load()
-    assert module is not None, "graphkan kernels are not available"
-    if not grad.is_contiguous():
-        raise ValueError("kan_features_grad_x: grad must be contiguous (it may be overwritten)")
-    return module.kan_features_grad_x(
-        x.contiguous(),
-        grid.contiguous(),
-        grad,
-        gate.contiguous(),
-        order,
-        uniform,
-        clamp,
-        write_block,
-    )
-
-
-@kan_features_grad_x.register_fake
-def _(x, grid, grad, gate, order, uniform, clamp, write_block):
-    return torch.empty_like(x)
-
-
-@torch.library.custom_op("graphkan::kan_pack_weight", mutates_args=())
-def kan_pack_weight(
-    base_weight: torch.Tensor, spline_weight: torch.Tensor, spline_scaler: torch.Tensor
-) -> torch.Tensor:
-    """``[w_b | w_s c]`` as ``(out, width * in)`` in the planar layout of the block;
-    ``base_weight`` and ``spline_scaler`` are (out, in) or empty tensors for none."""
-    module = _load()
-    assert module is not None, "graphkan kernels are not available"
-    return module.kan_pack_weight(
-        base_weight.contiguous(),
-        spline_weight.contiguous(),
-        spline_scaler.contiguous(),
-        spline_weight.new_empty(0),
-    )
-
-
-@kan_pack_weight.register_fake
-def _(base_weight, spline_weight, spline_scaler):
-    out_features, in_features, num_bases = spline_weight.shape
-    width = num_bases + int(base_weight.dim() == 2)
-    return spline_weight.new_empty(out_features, width * in_features)
-
-
-@torch.library.custom_op("graphkan::kan_unpack_grad", mutates_args=())
-def kan_unpack_grad(
-    grad: torch.Tensor,
-    spline_weight: torch.Tensor,
-    spline_scaler: torch.Tensor,
-    has_base: bool,
-    need_base: bool,
-    need_spline: bool,
-    need_scaler: bool,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The gradients of ``(base_weight, spline_weight, spline_scaler)`` from that of the
-    packed weight (out, width * in); an empty tensor for each one not needed or absent."""
-    module = _load()
-    assert module is not None, "graphkan kernels are not available"
-    grad_base, grad_spline, grad_scaler = module.kan_unpack_grad(
-        grad.contiguous(),
-        spline_weight.contiguous(),
-        spline_scaler.contiguous(),
-        has_base,
-        need_base,
-        need_spline,
-        need_scaler,
-    )
-    return grad_base, grad_spline, grad_scaler
-
-
-@kan_unpack_grad.register_fake
-def _(grad, spline_weight, spline_scaler, has_base, need_base, need_spline, need_scaler):
-    out_features, in_features, _ = spline_weight.shape
-    empty = spline_weight.new_empty(0)
-    return (
-        spline_weight.new_empty(out_features, in_features) if has_base and need_base else empty,
-        torch.empty_like(spline_weight) if need_spline else empty,
-        spline_weight.new_empty(out_features, in_features)
-        if spline_scaler.dim() == 2 and need_scaler
-        else empty,
-    )
 
 
 @torch.library.custom_op("graphkan::kan_linear_forward", mutates_args=())

@@ -57,12 +57,6 @@ def _silu_grad(x: Tensor) -> Tensor:
     return sigmoid * (1 + x * (1 - sigmoid))
 
 
-def _gate(x: Tensor, base: bool) -> Tensor:
-    # The kernels take sigmoid(x) and form silu(x) = x sigmoid(x) and its derivative
-    # themselves: one vectorised torch op instead of four.
-    return torch.sigmoid(x) if base else x.new_empty(0)
-
-
 def features(
     x: Tensor,
     grid: Tensor,
@@ -70,21 +64,9 @@ def features(
     uniform: bool,
     base: bool,
     clamp: bool,
-    out: Tensor | None = None,
 ) -> Tensor:
     """The planar feature block of ``x`` (rows, in) as ``(rows, width * in)``: plane 0 is
-    ``silu(x)`` when ``base``, the next ``n`` planes are ``B_0(x), ..., B_{n-1}(x)``.
-    ``out``, a contiguous buffer of that shape, is filled when given (and returned)."""
-    if _use_kernels(x, order):
-        gate = _gate(x, base)
-        module = _kernels.eager_module()
-        if module is not None:  # direct call: no custom-op dispatch for small layers
-            buffer = x.new_empty(0) if out is None else out
-            return module.kan_features(x.contiguous(), grid, gate, order, uniform, clamp, buffer)
-        block = _kernels.kan_features(x, grid, gate, order, uniform, clamp)
-        return block if out is None else out.copy_(block)
-    if out is not None:
-        return out.copy_(features(x, grid, order, uniform, base, clamp))
+    ``silu(x)`` when ``base``, the next ``n`` planes are ``B_0(x), ..., B_{n-1}(x)``."""
     spline_in = _clamped(x, grid, order) if clamp else x
     basis, _ = basis_and_derivative(spline_in, grid, order, uniform=uniform)
     planes = basis.transpose(1, 2)  # (rows, n, in)
@@ -104,20 +86,7 @@ def features_grad_x(
     write_block: bool = False,
 ) -> tuple[Tensor, Tensor | None]:
     """``dL/dx`` from ``dL/dblock`` (rows, width * in), and the block itself when
-    ``write_block`` (the kernels write it over ``grad``, which must then be a temporary)."""
-    if _use_kernels(x, order):
-        grad = grad.contiguous()
-        gate = _gate(x, base)
-        module = _kernels.eager_module()
-        if module is not None:
-            grad_x = module.kan_features_grad_x(
-                x.contiguous(), grid, grad, gate, order, uniform, clamp, write_block
-            )
-        else:
-            grad_x = _kernels.kan_features_grad_x(
-                x, grid, grad, gate, order, uniform, clamp, write_block
-            )
-        return grad_x, (grad if write_block else None)
+    ``write_block`` (the C++ pass writes it over the gradient; here it is computed anew)."""
     rows, in_features = x.shape
     planes = grad.view(rows, -1, in_features)
     spline_in = _clamped(x, grid, order) if clamp else x
@@ -139,17 +108,6 @@ def _packed_weight(
     base_weight: Tensor | None, spline_weight: Tensor, spline_scaler: Tensor | None
 ) -> Tensor:
     """``[w_b | w_s c]`` in the planar layout of the block, as ``(out, width * in)``."""
-    if _use_kernels(spline_weight, 0):
-        none = spline_weight.new_empty(0)
-        args = (
-            none if base_weight is None else base_weight.contiguous(),
-            spline_weight.contiguous(),
-            none if spline_scaler is None else spline_scaler.contiguous(),
-        )
-        module = _kernels.eager_module()
-        if module is None:
-            return _kernels.kan_pack_weight(*args)
-        return module.kan_pack_weight(*args, none)
     splines = spline_weight if spline_scaler is None else spline_weight * spline_scaler[..., None]
     planes = splines.transpose(1, 2)  # (out, n, in)
     if base_weight is not None:
@@ -165,25 +123,6 @@ def _unpacked_grad(
 ) -> tuple[Tensor | None, Tensor, Tensor | None]:
     """The gradients of ``(w_b, w_s, c)`` from that of ``[w_b | w_s c]`` (out, width * in)."""
     has_base = base_weight is not None
-    if _use_kernels(spline_weight, 0):
-        none = spline_weight.new_empty(0)
-        scaler = none if spline_scaler is None else spline_scaler.contiguous()
-        module = _kernels.eager_module()
-        unpack = module.kan_unpack_grad if module is not None else _kernels.kan_unpack_grad
-        grad_base, grad_spline, grad_scaler = unpack(
-            grad_weight.contiguous(),
-            spline_weight.contiguous(),
-            scaler,
-            has_base,
-            True,
-            True,
-            True,
-        )
-        return (
-            grad_base if has_base else None,
-            grad_spline,
-            None if spline_scaler is None else grad_scaler,
-        )
     out_features, in_features, _ = spline_weight.shape
     grad_weight = grad_weight.view(out_features, -1, in_features)
     grad_base = grad_weight[:, 0] if has_base else None
@@ -211,22 +150,18 @@ def _backward_tiles(
     need_x: bool,
     need_weight: bool,
 ) -> tuple[Tensor | None, Tensor | None]:
-    """``dL/dx`` and ``dL/dW`` (packed), tile by tile of rows through one buffer. The
-    packed weight comes in a list that this function empties, so that it is freed as soon
-    as the last tile's block gradient exists."""
+    """``dL/dx`` and ``dL/dW`` (packed), tile by tile of rows. The packed weight comes in
+    a list that this function empties, so that it is freed as soon as the last tile's block
+    gradient exists."""
     weight = weights.pop()
     rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1))
-    buffer = x.new_empty(tile, weight.size(1))
     grad_x = x.new_empty(x.shape) if need_x and rows > tile else None
     grad_weight = None
     for start in range(0, max(rows, 1), tile):
         stop = min(start + tile, rows)
         x_tile, grad_tile = x[start:stop], grad_out[start:stop]
-        out = buffer[: stop - start]
         if need_x:
-            # One pass reads dL/dblock for the input gradient and writes the block over it
-            # for the weight gradient: a single (rows, width * in) buffer.
-            grad_block = torch.mm(grad_tile, weight, out=out)
+            grad_block = grad_tile @ weight
             if stop >= rows:
                 del weight
             grad_x_tile, block = features_grad_x(
@@ -238,7 +173,7 @@ def _backward_tiles(
             else:
                 grad_x[start:stop] = grad_x_tile
         else:
-            block = features(x_tile, grid, *options, out=out)
+            block = features(x_tile, grid, *options)
         if need_weight:
             assert block is not None
             if grad_weight is None:
@@ -274,8 +209,8 @@ class KANFunction(torch.autograd.Function):
         base = base_weight is not None
         ctx.save_for_backward(x, grid, base_weight, spline_weight, spline_scaler)
         ctx.options = (order, uniform, base, clamp)
-        ctx.eager = _use_kernels(x, order)
-        if ctx.eager:  # the whole layer in C++ (see kan_features.cpp)
+        ctx.use_kernels = _use_kernels(x, order)
+        if ctx.use_kernels:  # the whole layer in C++ (see kan_features.cpp)
             module = _kernels.eager_module()  # called directly unless compiling
             none = x.new_empty(0)
             forward = _kernels.kan_linear_forward if module is None else module.kan_linear_forward
@@ -297,12 +232,9 @@ class KANFunction(torch.autograd.Function):
         if rows <= tile:
             return _linear(features(x, grid, order, uniform, base, clamp), weight, bias)
         out = x.new_empty(rows, weight.size(0))
-        buffer = x.new_empty(tile, weight.size(1))
         for start in range(0, rows, tile):
             stop = min(start + tile, rows)
-            block = features(
-                x[start:stop], grid, order, uniform, base, clamp, buffer[: stop - start]
-            )
+            block = features(x[start:stop], grid, order, uniform, base, clamp)
             _linear(block, weight, bias, out=out[start:stop])
         return out
 
@@ -313,7 +245,7 @@ class KANFunction(torch.autograd.Function):
         need_x, _, need_base, need_spline, need_scaler, need_bias = ctx.needs_input_grad[:6]
         need_weight = need_base or need_spline or need_scaler
         grad_x = grad_base = grad_spline = grad_scaler = grad_bias = None
-        if ctx.eager:
+        if ctx.use_kernels:
             module = _kernels.eager_module()
             none = x.new_empty(0)
             backward = (
