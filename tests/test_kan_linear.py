@@ -69,6 +69,20 @@ def test_leading_dimensions_and_dtypes():
     assert KANLinear(3, 7)(torch.randn(0, 3)).shape == (0, 7)
 
 
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_half_precision_runs_and_stays_close(dtype):
+    """The kernels are float32/float64 code; half precision takes the torch path."""
+    torch.manual_seed(0)
+    layer = KANLinear(12, 5)
+    x = torch.rand(16, 12) * 1.8 - 0.9
+    expected = layer(x)
+    half = layer.to(dtype)
+    y = half(x.to(dtype).requires_grad_())
+    y.float().sum().backward()
+    assert y.dtype == dtype
+    torch.testing.assert_close(y.float(), expected, atol=0.05, rtol=0.05)
+
+
 @pytest.mark.parametrize("order", [1, 2, 3, 4])
 def test_gradcheck_uniform_grid(order):
     torch.manual_seed(0)

@@ -38,7 +38,13 @@ MIN_TILE_ROWS = 64
 
 
 def _use_kernels(x: Tensor, order: int) -> bool:
-    return x.device.type == "cpu" and order <= 7 and _kernels.available()
+    # The kernels are CPU code for float32 and float64; half precision takes the torch path.
+    return (
+        x.device.type == "cpu"
+        and x.dtype in (torch.float32, torch.float64)
+        and order <= 7
+        and _kernels.available()
+    )
 
 
 def _tile_rows(rows: int, block_width: int) -> int:
