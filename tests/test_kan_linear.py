@@ -408,5 +408,7 @@ def test_bad_inputs():
         layer(torch.ones(4, 3, dtype=torch.long))
     with pytest.raises(TypeError, match="torch.Tensor"):
         layer([[1.0, 2.0, 3.0]])
+    with pytest.raises(TypeError, match="torch.float32 parameters but got a torch.float64"):
+        layer(torch.randn(4, 3, dtype=torch.float64))
     with pytest.raises(ValueError, match="new_grid_size"):
         layer.extend_grid(0)

@@ -186,6 +186,11 @@ class KANLinear(torch.nn.Module):
             )
         if not x.is_floating_point():
             raise TypeError(f"KANLinear expects a floating-point input, got {x.dtype}")
+        if x.dtype != self.spline_weight.dtype:
+            raise TypeError(
+                f"KANLinear has {self.spline_weight.dtype} parameters but got a {x.dtype} "
+                "input: convert one to the other (e.g. layer.to(x.dtype))"
+            )
 
     def forward(self, x: Tensor) -> Tensor:
         """Apply the layer.
