@@ -19,7 +19,8 @@ is measured against it in the same run, with the same rows and ``out``:
 Measured: forward+backward time (``y.backward(g)``, gradients of the input and all
 parameters; interleaved round-robin, median and IQR), peak memory of one
 forward+backward (allocator events of the torch profiler: the most tensor memory the
-step holds beyond its inputs and parameters, gradients included), and exactness: the
+step holds beyond its inputs and parameters, gradients included; graphkan's kept scratch
+buffers are freed first so that they count), and exactness: the
 relative error of the output and of the input gradient against an independent float64
 reference built from scipy's ``BSpline.basis_element`` with each layer's own weights
 (in float32, and in float64 where the layer runs in float64).
