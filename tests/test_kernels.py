@@ -95,7 +95,7 @@ def test_block_and_input_gradient_match_the_torch_path(case, clamp, base, dtype)
     grad_x, written = kernel_grad_x(
         x, grid, grad.clone(), order, uniform, base, clamp, write_block=True
     )
-    expected_grad_x, _ = _kan_function.features_grad_x(x, grid, grad, order, uniform, base, clamp)
+    expected_grad_x = _kan_function.features_grad_x(x, grid, grad, order, uniform, base, clamp)
     scale = expected_grad_x.abs().max().item()
     torch.testing.assert_close(grad_x, expected_grad_x, atol=eps * scale, rtol=0)
     torch.testing.assert_close(written, expected_block, atol=eps, rtol=0)
@@ -245,7 +245,7 @@ def test_every_vector_variant_matches_the_torch_path(isa, in_features, dtype):
         grad_x, written = kernel_grad_x(
             x, grid, grad.clone(), 3, True, True, clamp, write_block=True
         )
-        expected_grad_x, _ = _kan_function.features_grad_x(x, grid, grad, 3, True, True, clamp)
+        expected_grad_x = _kan_function.features_grad_x(x, grid, grad, 3, True, True, clamp)
         finite = ~torch.isnan(x)
         scale = expected_grad_x[finite].abs().max().item()
         torch.testing.assert_close(

@@ -753,7 +753,7 @@ torch::Tensor kan_linear_forward(torch::Tensor x, torch::Tensor grid, torch::Ten
   x = x.contiguous();
   const torch::Tensor weight = packed_weight(base, spline.contiguous(), scaler);
   const torch::Tensor gate = base.dim() == 2 ? torch::sigmoid(x) : torch::empty({0}, x.options());
-  const bool has_bias = bias.dim() == 1 && bias.numel() == spline.size(0) && spline.size(0) > 0;
+  const bool has_bias = bias.numel() > 0;  // an empty tensor means no bias
   const int64_t rows = x.size(0), cols = weight.size(1);
   const int64_t tile = tile_rows(rows, cols, tile_elements, min_tile_rows);
   torch::Tensor buffer = scratch(workspace.block, tile, cols, x.options());

@@ -89,10 +89,8 @@ def features_grad_x(
     uniform: bool,
     base: bool,
     clamp: bool,
-    write_block: bool = False,
-) -> tuple[Tensor, Tensor | None]:
-    """``dL/dx`` from ``dL/dblock`` (rows, width * in), and the block itself when
-    ``write_block`` (the C++ pass writes it over the gradient; here it is computed anew)."""
+) -> Tensor:
+    """``dL/dx`` from ``dL/dblock`` (rows, width * in)."""
     rows, in_features = x.shape
     planes = grad.view(rows, -1, in_features)
     spline_in = _clamped(x, grid, order) if clamp else x
@@ -106,8 +104,7 @@ def features_grad_x(
         grad_x = planes[:, 0] * _silu_grad(x) + (planes[:, 1:] * deriv).sum(1)
     else:
         grad_x = (planes * deriv).sum(1)
-    block = features(x, grid, order, uniform, base, clamp) if write_block else None
-    return grad_x, block
+    return grad_x
 
 
 def _packed_weight(
@@ -170,23 +167,19 @@ def _backward_tiles(
             grad_block = grad_tile @ weight
             if stop >= rows:
                 del weight
-            grad_x_tile, block = features_grad_x(
-                x_tile, grid, grad_block, *options, write_block=need_weight
-            )
+            grad_x_tile = features_grad_x(x_tile, grid, grad_block, *options)
             del grad_block
             if grad_x is None:
                 grad_x = grad_x_tile
             else:
                 grad_x[start:stop] = grad_x_tile
-        else:
-            block = features(x_tile, grid, *options)
         if need_weight:
-            assert block is not None
+            block = features(x_tile, grid, *options)
             if grad_weight is None:
                 grad_weight = grad_tile.t() @ block
             else:
                 grad_weight.addmm_(grad_tile.t(), block)
-        del block
+            del block
     return grad_x, grad_weight
 
 
@@ -252,6 +245,7 @@ class KANFunction(torch.autograd.Function):
         need_weight = need_base or need_spline or need_scaler
         grad_x = grad_base = grad_spline = grad_scaler = grad_bias = None
         if ctx.use_kernels:
+            order, uniform, _, clamp = ctx.options
             module = _kernels.eager_module()
             none = x.new_empty(0)
             backward = (
@@ -264,8 +258,9 @@ class KANFunction(torch.autograd.Function):
                 none if base_weight is None else base_weight,
                 spline_weight,
                 none if spline_scaler is None else spline_scaler,
-                *ctx.options[:2],
-                ctx.options[3],
+                order,
+                uniform,
+                clamp,
                 need_x,
                 need_base,
                 need_spline,
