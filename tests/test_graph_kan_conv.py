@@ -78,7 +78,11 @@ def test_pyg_module_conventions():
     inverse[perm] = torch.arange(10)
     permuted = conv(x[perm], inverse[edge_index])
     torch.testing.assert_close(permuted, expected[perm], atol=1e-6, rtol=1e-5)
-    assert repr(conv) == "GraphKANConv(8, 16, s=0.2, residual='input')"
+    assert repr(conv) == (
+        "GraphKANConv(8, 16, s=0.2, residual='input', grid_size=5, spline_order=3, "
+        "grid_range=(-1.0, 1.0), method='auto', learnable_modulation=False, normalize=True, "
+        "add_self_loops=False, cached=False)"
+    )
 
 
 def test_pyg_mini_batch_of_graphs_equals_each_graph_alone():

@@ -33,10 +33,38 @@ class GraphKANConv(torch.nn.Module):
     so the layer starts as the plain one (the "learnable modulation matrix" the paper's
     discussion mentions, restricted to the given edges). The parameter has one entry per
     column of ``edge_index`` and is created on the first call unless ``num_edges`` is
-    given (build the optimiser after that call, as for PyG's lazy modules).
+    given (build the optimiser after that call, as for PyG's lazy modules); loading a
+    state_dict into a fresh layer creates it with the saved size.
+
+    **What differs from** :class:`~torch_geometric.nn.conv.GCNConv`. The call
+    ``conv(x, edge_index, edge_weight)`` is the same, but the layer is not a drop-in
+    replacement:
+
+    - *No self-loops by default.* The paper's :math:`\hat{\mathbf{A}} =
+      \mathbf{D}^{-1/2}\mathbf{A}\mathbf{D}^{-1/2}` has none (``GCNConv`` adds them:
+      :math:`\tilde{\mathbf{A}} = \mathbf{A} + \mathbf{I}`); a node's own features
+      reach the output through the residual instead. ``add_self_loops=True`` adds the
+      missing ones with weight 1. An isolated node propagates nothing (zero row of
+      :math:`\mathbf{P}`), where ``GCNConv`` keeps its self-loop.
+    - *Two hops and a residual.* :math:`\mathbf{P}` mixes one- and two-hop neighbours,
+      and the KAN sees :math:`\mathbf{P}\mathbf{H} + \mathbf{X}`, not
+      :math:`\hat{\mathbf{A}}\mathbf{H}\mathbf{W}`: with ``residual="input"`` (the
+      default) the input (or ``x0``, which must have the shape of ``x``) is added to
+      its propagation before the KAN maps ``in_channels`` to ``out_channels``.
+    - *The input must fit the spline grid.* The KAN's B-splines live on ``grid_range``
+      (default :math:`[-1, 1]`, extended by ``spline_order`` intervals each side);
+      outside it only the base branch acts. On a regular graph
+      :math:`\mathbf{P}\mathbf{H}` is a weighted mean of neighbours, so
+      :math:`\mathbf{P}\mathbf{H} + \mathbf{X}` spans about twice the range of
+      :math:`\mathbf{H}`; at a hub, where :math:`\hat{\mathbf{A}}` weighs neighbours
+      by :math:`1/\sqrt{d_i d_j}`, it can exceed that. Scale the features (``tanh``, a
+      norm), widen ``grid_range`` or call :meth:`~graphkan.nn.KANLinear.update_grid`
+      on representative inputs.
 
     Args:
-        in_channels (int): Size of each input sample.
+        in_channels (int): Size of each input sample, or ``-1`` to infer it from the
+            first input (lazy, as in PyG's ``Linear``; the KAN is then materialised and
+            initialised on the first call).
         out_channels (int): Size of each output sample.
         s (float, optional): The modulation :math:`s \in [0, 1]` (default: ``0.2``).
         grid_size (int, optional): KAN grid intervals (default: ``5``).
@@ -53,6 +81,10 @@ class GraphKANConv(torch.nn.Module):
         cached (bool, optional): Reuse the first graph's operator (default: ``False``).
         method (str, optional): Propagation method of
             :class:`~graphkan.nn.SpectralModulation` (default: ``"auto"``).
+        device (torch.device, optional): Device of the parameters (default: the current
+            default device).
+        dtype (torch.dtype, optional): Dtype of the parameters (default: the default
+            floating-point dtype).
         **kan_kwargs: Further arguments of :class:`~graphkan.nn.KANLinear`
             (``grid_range``, ``base_activation``, ``bias``, ``scale_noise``, ...).
 
@@ -79,6 +111,8 @@ class GraphKANConv(torch.nn.Module):
         add_self_loops: bool = False,
         cached: bool = False,
         method: str = "auto",
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
         **kan_kwargs,
     ) -> None:
         super().__init__()
@@ -86,6 +120,13 @@ class GraphKANConv(torch.nn.Module):
             raise ValueError(f"residual must be one of {_RESIDUALS}, got {residual!r}")
         if num_edges is not None and (not isinstance(num_edges, int) or num_edges < 0):
             raise ValueError(f"num_edges must be a non-negative integer, got {num_edges!r}")
+        if isinstance(in_channels, bool) or not isinstance(in_channels, int):
+            raise ValueError(f"in_channels must be an integer (-1: lazy), got {in_channels!r}")
+        if in_channels < 1 and in_channels != -1:
+            raise ValueError(
+                f"in_channels must be a positive integer, or -1 to infer it on the first "
+                f"call, got {in_channels!r}"
+            )
         self.in_channels = in_channels
         self.out_channels = out_channels
         self.residual = residual
@@ -93,15 +134,23 @@ class GraphKANConv(torch.nn.Module):
         self.propagation = SpectralModulation(
             s=s, normalize=normalize, add_self_loops=add_self_loops, cached=cached, method=method
         )
+        # Factory kwargs only when given, as nn.Linear takes them; in_channels=-1 makes the
+        # KAN lazy (materialised with reset_parameters on the first call).
+        factory = {k: v for k, v in (("device", device), ("dtype", dtype)) if v is not None}
         self.kan = KANLinear(
-            in_channels, out_channels, grid_size=grid_size, spline_order=spline_order, **kan_kwargs
+            in_channels,
+            out_channels,
+            grid_size=grid_size,
+            spline_order=spline_order,
+            **factory,
+            **kan_kwargs,
         )
         if not learnable_modulation:
             self.register_parameter("modulation", None)
         elif num_edges is None:
-            self.modulation = UninitializedParameter()
+            self.modulation = UninitializedParameter(**factory)
         else:
-            self.modulation = Parameter(torch.empty(num_edges))
+            self.modulation = Parameter(torch.empty(num_edges, **factory))
         self.reset_parameters()
 
     @property
@@ -115,6 +164,28 @@ class GraphKANConv(torch.nn.Module):
             self.modulation, UninitializedParameter
         ):
             torch.nn.init.zeros_(self.modulation)
+
+    def _load_from_state_dict(
+        self,
+        state_dict: dict,
+        prefix: str,
+        local_metadata: dict,
+        strict: bool,
+        missing_keys: list,
+        unexpected_keys: list,
+        error_msgs: list,
+    ) -> None:
+        # A lazy modulation (no num_edges given) takes its size from the checkpoint, as
+        # torch's LazyModuleMixin does, so a trained layer loads into a fresh one.
+        key = prefix + "modulation"
+        if isinstance(self.modulation, UninitializedParameter) and key in state_dict:
+            saved = state_dict[key]
+            if isinstance(saved, Tensor) and not isinstance(saved, UninitializedParameter):
+                with torch.no_grad():
+                    self.modulation.materialize(saved.shape)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
 
     def _edge_modulation(self, edge_index, x: Tensor) -> Tensor | None:
         if self.modulation is None:
@@ -150,11 +221,17 @@ class GraphKANConv(torch.nn.Module):
             x0 (torch.Tensor, optional): The initial residual, shaped like ``x``
                 (default: ``x`` itself).
         """
-        if not isinstance(x, Tensor) or x.dim() not in (2, 3) or x.size(-1) != self.in_channels:
+        # The feature size is checked where it is known (in_channels=-1: the KAN learns it
+        # on its first call and checks every later one).
+        channels = self.in_channels if self.in_channels > 0 else "F"
+        if (
+            not isinstance(x, Tensor)
+            or x.dim() not in (2, 3)
+            or (self.in_channels > 0 and x.size(-1) != self.in_channels)
+        ):
             got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
             raise ValueError(
-                f"GraphKANConv expects x of shape [N, {self.in_channels}] or "
-                f"[B, N, {self.in_channels}], got {got}"
+                f"GraphKANConv expects x of shape [N, {channels}] or [B, N, {channels}], got {got}"
             )
         if x0 is not None and (not isinstance(x0, Tensor) or x0.shape != x.shape):
             got = tuple(x0.shape) if isinstance(x0, Tensor) else type(x0).__name__
@@ -171,7 +248,12 @@ class GraphKANConv(torch.nn.Module):
         return self.kan(h) + self.kan(x0)
 
     def __repr__(self) -> str:
+        prop, kan = self.propagation, self.kan
         return (
             f"{self.__class__.__name__}({self.in_channels}, {self.out_channels}, "
-            f"s={self.s}, residual={self.residual!r})"
+            f"s={self.s}, residual={self.residual!r}, grid_size={kan.grid_size}, "
+            f"spline_order={kan.spline_order}, grid_range={kan.grid_range}, "
+            f"method={prop.method!r}, learnable_modulation={self.learnable_modulation}, "
+            f"normalize={prop.normalize}, add_self_loops={prop.add_self_loops}, "
+            f"cached={prop.cached})"
         )

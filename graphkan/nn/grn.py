@@ -10,6 +10,16 @@ def _root(squares: Tensor) -> Tensor:
     return squares.clamp_min(torch.finfo(squares.dtype).tiny).sqrt()
 
 
+def _safe_scale(amax: Tensor) -> Tensor:
+    """The divisor of a channel: its largest magnitude, 1 for an all-zero channel.
+
+    Detached: the norm is positively homogeneous, ``|x| = m |x / m|`` for any constant
+    ``m > 0``, so treating ``m`` as a constant gives the exact gradient (of any order).
+    """
+    amax = amax.detach()
+    return torch.where(amax > 0, amax, torch.ones_like(amax))
+
+
 class GRN(torch.nn.Module):
     r"""Global response normalisation from the `"ConvNeXt V2: Co-designing and Scaling
     ConvNets with Masked Autoencoders" <https://arxiv.org/abs/2301.00808>`_ paper,
@@ -24,10 +34,25 @@ class GRN(torch.nn.Module):
     initialisation. Each graph is normalised on its own: its output never depends on the
     other graphs of the batch.
 
+    The norm :math:`G_{g,c}` is computed without overflow or underflow: each channel is
+    divided by its largest magnitude in the graph before squaring (so any finite input
+    gives a finite output, where :math:`x^2` would overflow above about ``1.8e19`` in
+    float32), and an all-zero channel has response 0 and a finite (zero) gradient.
+
+    Dtypes: the output has the dtype of ``x``. The statistics and the affine map are
+    computed in the promotion of ``x``'s and the parameters' dtypes, at least float32,
+    and cast back, so a float16/bfloat16 input (under :func:`torch.autocast`, say) stays
+    half precision with float32 accuracy in its sums, and the parameters keep their dtype
+    (their gradients come back in it).
+
     Args:
         channels (int): Number of feature channels :math:`C`.
         eps (float, optional): Added to the mean response for stability
             (default: ``1e-6``).
+        device (torch.device, optional): Device of the parameters (default: the current
+            default device).
+        dtype (torch.dtype, optional): Dtype of the parameters (default: the default
+            floating-point dtype).
 
     Shapes:
         - **input:** node features :math:`(B, N, C)` (``B`` graphs of ``N`` nodes) or
@@ -37,7 +62,13 @@ class GRN(torch.nn.Module):
         - **output:** the shape of the input
     """
 
-    def __init__(self, channels: int, eps: float = 1e-6) -> None:
+    def __init__(
+        self,
+        channels: int,
+        eps: float = 1e-6,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> None:
         super().__init__()
         if not isinstance(channels, int) or channels < 1:
             raise ValueError(f"channels must be a positive integer, got {channels!r}")
@@ -45,8 +76,9 @@ class GRN(torch.nn.Module):
             raise ValueError(f"eps must be > 0, got {eps!r}")
         self.channels = channels
         self.eps = eps
-        self.gamma = Parameter(torch.empty(channels))
-        self.beta = Parameter(torch.empty(channels))
+        factory = {"device": device, "dtype": dtype}
+        self.gamma = Parameter(torch.empty(channels, **factory))
+        self.beta = Parameter(torch.empty(channels, **factory))
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -68,8 +100,14 @@ class GRN(torch.nn.Module):
             raise ValueError(
                 f"GRN expects x of shape [N, {self.channels}] or [B, N, {self.channels}], got {got}"
             )
+        if not x.is_floating_point():
+            raise TypeError(f"GRN expects a floating-point input, got {x.dtype}")
+        compute = torch.promote_types(torch.promote_types(x.dtype, self.gamma.dtype), torch.float32)
+        work = x.to(compute)
         if batch is None:
-            response = _root(x.pow(2).sum(dim=-2, keepdim=True))  # (..., 1, C)
+            peak = _safe_scale(work.abs().amax(dim=-2, keepdim=True))  # (..., 1, C)
+            squares = (work / peak).square().sum(dim=-2, keepdim=True)
+            response = peak * _root(squares)
             scale = response / (response.mean(dim=-1, keepdim=True) + self.eps)
         else:
             if x.dim() != 2:
@@ -82,20 +120,29 @@ class GRN(torch.nn.Module):
             if batch.dtype not in (torch.long, torch.int32):
                 raise TypeError(f"batch must be an integer tensor, got {batch.dtype}")
             batch = batch.long()
+            # Host reads (the graph count, the range check) are impossible on the meta
+            # device and graph breaks under torch.compile: pass num_graphs there.
+            host_sync = not torch.compiler.is_compiling() and batch.device.type != "meta"
             if num_graphs is None:
+                if batch.device.type == "meta":
+                    raise ValueError("GRN on the meta device needs num_graphs with a batch vector")
                 num_graphs = int(batch.max()) + 1 if batch.numel() else 0
-            if not torch.compiler.is_compiling() and batch.numel():
+            if host_sync and batch.numel():
                 low, high = int(batch.min()), int(batch.max())
                 if low < 0 or high >= num_graphs:
                     raise ValueError(
                         f"batch holds graph indices in [{low}, {high}], "
                         f"expected 0..{num_graphs - 1}"
                     )
-            squares = x.new_zeros(num_graphs, self.channels)
-            squares = squares.index_add(0, batch, x.pow(2))
-            response = _root(squares)
+            magnitude = work.abs()
+            peak = magnitude.new_zeros(num_graphs, self.channels)
+            peak = _safe_scale(peak.index_reduce(0, batch, magnitude, "amax"))
+            squares = work.new_zeros(num_graphs, self.channels)
+            squares = squares.index_add(0, batch, (work / peak[batch]).square())
+            response = peak * _root(squares)
             scale = (response / (response.mean(dim=-1, keepdim=True) + self.eps))[batch]
-        return self.gamma * (x * scale) + self.beta + x
+        out = self.gamma.to(compute) * (work * scale) + self.beta.to(compute) + work
+        return out.to(x.dtype)
 
     def __repr__(self) -> str:
         return f"{self.__class__.__name__}({self.channels})"

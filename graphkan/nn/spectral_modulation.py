@@ -14,6 +14,10 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 _METHODS = ("auto", "dense", "sparse", "message_passing")
 
+# torch's CSR product has no float16/bfloat16 kernel on the CPU ("addmm_out_sparse_csr_impl_mkl
+# not implemented for 'Half'"): the sparse path computes in float32 for these dtypes.
+_HALF = (torch.float16, torch.bfloat16)
+
 # The automatic choice (see the class docstring); calibrated by benchmarks/propagation.py.
 DENSE_MAX_NODES = 4096
 DENSE_ALWAYS_NODES = 256
@@ -30,13 +34,28 @@ class _Graph(NamedTuple):
 
 
 def _csr(row: Tensor, col: Tensor, graph: _Graph) -> Tensor:
-    """The matrix with ``weight`` at ``(row, col)`` (duplicates summed), in CSR form."""
+    """The matrix with ``weight`` at ``(row, col)`` (duplicates summed), in CSR form.
+
+    Eager only: TorchDynamo cannot trace torch.sparse constructors (nor the
+    ``warnings.catch_warnings`` block), so compiled code uses :func:`_edge_product`.
+    """
     n = graph.num_nodes
     with warnings.catch_warnings():  # torch's "CSR support is in beta" notice
         warnings.filterwarnings("ignore", message="Sparse CSR tensor support")
         indices = torch.stack([row, col])
         coo = torch.sparse_coo_tensor(indices, graph.weight, (n, n), check_invariants=False)
         return coo.coalesce().to_sparse_csr()
+
+
+def _edge_product(graph: _Graph, x: Tensor) -> Tensor:
+    """``Â @ x`` for ``x`` of shape ``[N, F]``, from the edge list (gather, scale, scatter).
+
+    The sparse path's form where torch.sparse is unavailable: inside :func:`torch.compile`
+    (inductor fuses the gather and the scale into the scatter, so no ``E x F`` message
+    tensor is kept) and on the ``meta`` device. Differentiable in ``x`` like the CSR one.
+    """
+    messages = x.index_select(0, graph.row) * graph.weight.unsqueeze(-1)
+    return x.new_zeros(graph.num_nodes, x.size(-1)).index_add(0, graph.col, messages)
 
 
 class _SparseProduct(torch.autograd.Function):
@@ -191,7 +210,13 @@ class SpectralModulation(MessagePassing):
             raise TypeError(
                 f"edge_index must be an integer tensor (torch.long), got {edge_index.dtype}"
             )
-        if not torch.compiler.is_compiling() and edge_index.numel() > 0:
+        # The range check reads two numbers back to the host: not inside a compiled graph,
+        # and impossible on the meta device (no data).
+        if (
+            not torch.compiler.is_compiling()
+            and edge_index.device.type != "meta"
+            and edge_index.numel() > 0
+        ):
             low, high = int(edge_index.min()), int(edge_index.max())
             if low < 0 or high >= num_nodes:
                 raise ValueError(
@@ -327,9 +352,14 @@ class SpectralModulation(MessagePassing):
                     "method='sparse' does not differentiate edge weights; use 'dense' or "
                     "'message_passing' for edge weights that require gradients"
                 )
-            # Â and Â^T in CSR, both built once: torch's own backward of a CSR product
-            # transposes the matrix on every call, which costs more than the product.
-            op = (_csr(graph.col, graph.row, graph), _csr(graph.row, graph.col, graph))
+            if x.dtype in _HALF:  # no half-precision CSR product on the CPU: float32
+                graph = graph._replace(weight=graph.weight.float())
+            if compiling or x.device.type == "meta":
+                op = graph  # no torch.sparse there: the edge-list product
+            else:
+                # Â and Â^T in CSR, both built once: torch's own backward of a CSR product
+                # transposes the matrix on every call, which costs more than the product.
+                op = (_csr(graph.col, graph.row, graph), _csr(graph.row, graph.col, graph))
         else:
             op = graph
         result = (method, op)
@@ -359,7 +389,26 @@ class SpectralModulation(MessagePassing):
             raise ValueError(f"x must have shape [N, F] or [B, N, F], got {got}")
         if not x.is_floating_point():
             raise TypeError(f"x must be a floating-point tensor, got {x.dtype}")
-        method, op = self._operator(x, edge_index, edge_weight, edge_modulation)
+        device_type = x.device.type
+        if torch.amp.is_autocast_available(device_type) and torch.is_autocast_enabled(device_type):
+            # Propagation is not an autocast op: it runs in the dtype of its input, on
+            # every path (autocast would turn only the dense path's matmul into bf16, so
+            # the output dtype would depend on the graph size through method="auto", and
+            # the memo could keep an operator made under autocast for later fp32 calls).
+            with torch.autocast(device_type, enabled=False):
+                return self._propagate_all(x, edge_index, edge_weight, edge_modulation)
+        return self._propagate_all(x, edge_index, edge_weight, edge_modulation)
+
+    def _propagate_all(
+        self, x: Tensor, edge_index, edge_weight: Tensor | None, edge_modulation: Tensor | None
+    ) -> Tensor:
+        if self._explain:
+            # PyG's explainers (set_masks) put a mask on the messages of `propagate`: take
+            # the message-passing path, rebuilt each call, so the mask gets its gradient.
+            method: str = "message_passing"
+            op: object = self.normalized_graph(x, edge_index, edge_weight, edge_modulation)
+        else:
+            method, op = self._operator(x, edge_index, edge_weight, edge_modulation)
         if method == "dense":
             return torch.matmul(op, x)
         if method == "sparse":
@@ -370,17 +419,55 @@ class SpectralModulation(MessagePassing):
         mixed = torch.lerp(x, first, self.s)
         return self.propagate(edges, x=mixed, edge_weight=graph.weight)
 
-    def _sparse_apply(self, adj: tuple[Tensor, Tensor], x: Tensor) -> Tensor:
+    def _sparse_apply(self, adj: tuple[Tensor, Tensor] | _Graph, x: Tensor) -> Tensor:
         if x.dim() == 3:  # [B, N, F] -> [N, B*F]: one sparse product for the whole batch
             b, n, f = x.shape
             flat = x.transpose(0, 1).reshape(n, b * f)
             return self._sparse_apply(adj, flat).reshape(n, b, f).transpose(0, 1)
+        compute = adj.weight.dtype if isinstance(adj, _Graph) else adj[0].dtype
+        if compute != x.dtype:  # half precision: float32 products, result cast back
+            return self._sparse_apply(adj, x.to(compute)).to(x.dtype)
         # Right to left: A((1 - s) x + s A x), two products, A^2 never formed.
+        if isinstance(adj, _Graph):
+            first = _edge_product(adj, x)
+            return _edge_product(adj, torch.lerp(x, first, self.s))
         first = _SparseProduct.apply(adj[0], adj[1], x)
         return _SparseProduct.apply(adj[0], adj[1], torch.lerp(x, first, self.s))
 
     def message(self, x_j: Tensor, edge_weight: Tensor) -> Tensor:
         return edge_weight.view(-1, 1) * x_j
+
+    def explain_message(self, inputs: Tensor, dim_size: int | None) -> Tensor:
+        """Scale each message by the explainer's edge mask (PyG's explain protocol).
+
+        The messages are those of the input edges, in their order (existing self-loops
+        included), followed with ``add_self_loops=True`` by one added loop per node. The
+        mask covers the input edges; the added loops are not explained (mask 1), as in
+        PyG. Unlike PyG's default, which assumes a convolution that drops the input's
+        self-loops, an input self-loop keeps its own mask entry.
+        """
+        edge_mask = self._edge_mask
+        if edge_mask is None:
+            raise ValueError(
+                "SpectralModulation is in explain mode but has no edge mask: set one with "
+                "torch_geometric.explain.algorithm.utils.set_masks"
+            )
+        if self._apply_sigmoid:
+            edge_mask = edge_mask.sigmoid()
+        num_messages = inputs.size(self.node_dim)
+        num_masked = edge_mask.size(0)
+        if num_messages != num_masked:
+            added = num_messages - num_masked
+            if not self.add_self_loops or added != dim_size:
+                raise ValueError(
+                    f"the edge mask has {num_masked} entries, but the graph has "
+                    f"{num_messages - (dim_size if self.add_self_loops else 0)} input edges "
+                    "(explanations need the graph as the edge_index the mask was made for)"
+                )
+            edge_mask = torch.cat([edge_mask, edge_mask.new_ones(added)])
+        shape = [1] * inputs.dim()
+        shape[self.node_dim] = -1
+        return inputs * edge_mask.view(shape)
 
     # ------------------------------------------------------------ spectrum
     def frequency_response(self, lam: Tensor | float) -> Tensor:
@@ -402,4 +489,8 @@ class SpectralModulation(MessagePassing):
         return 1.0 / ((1.0 + self.s) * lam - self.s * lam * lam)
 
     def __repr__(self) -> str:
-        return f"{self.__class__.__name__}(s={self.s}, method={self.method!r})"
+        return (
+            f"{self.__class__.__name__}(s={self.s}, method={self.method!r}, "
+            f"normalize={self.normalize}, add_self_loops={self.add_self_loops}, "
+            f"cached={self.cached})"
+        )
