@@ -725,7 +725,14 @@ torch::Tensor scratch(torch::Tensor* slots, int64_t rows, int64_t cols,
   const int64_t numel = rows * cols;
   if (numel > kMaxKeptElements) return torch::empty({rows, cols}, options);
   torch::Tensor& slot = slots[options.dtype() == torch::kDouble ? 1 : 0];
-  if (!slot.defined() || slot.numel() < numel) slot = torch::empty({numel}, options);
+  if (!slot.defined() || slot.numel() < numel) {
+    // A kept buffer must be a normal tensor even when it is first needed under
+    // torch.inference_mode(): an inference tensor could not be written by the next call
+    // outside inference mode (a training step, say). Writing a normal tensor inside
+    // inference mode is allowed, so one buffer serves both.
+    c10::InferenceMode normal_tensors(false);
+    slot = torch::empty({numel}, options);
+  }
   return slot.narrow(0, 0, numel).view({rows, cols});
 }
 

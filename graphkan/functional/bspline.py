@@ -21,6 +21,8 @@ last knot counts as inside, as in scipy, which matters only for order 0).
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -55,8 +57,10 @@ def make_grid(
     if spline_order < 0:
         raise ValueError(f"spline_order must be an integer >= 0, got {spline_order!r}")
     low, high = float(grid_range[0]), float(grid_range[1])
-    if not low < high:
-        raise ValueError(f"grid_range must be (low, high) with low < high, got {grid_range!r}")
+    if not (math.isfinite(low) and math.isfinite(high) and low < high):
+        raise ValueError(
+            f"grid_range must be finite (low, high) with low < high, got {grid_range!r}"
+        )
     step = (high - low) / grid_size
     steps = torch.arange(-spline_order, grid_size + spline_order + 1, dtype=torch.float64)
     knots = (low + step * steps).to(dtype=dtype or torch.get_default_dtype(), device=device)
@@ -79,6 +83,31 @@ def check_grid(grid: Tensor, order: int) -> None:
         raise ValueError("grid contains non-finite knots")
     if not bool((grid.diff(dim=-1) > 0).all()):
         raise ValueError("grid knots must be strictly increasing along each feature")
+
+
+def grid_problem(grid: Tensor, order: int, grid_size: int | None = None) -> str | None:
+    """What is wrong with ``grid`` as an ``(in_features, G + 2k + 1)`` knot grid of order
+    ``order`` (finite, strictly increasing knots), or ``None`` when it is valid. Values
+    are not checked on the ``meta`` device, which has none."""
+    if grid.dim() != 2 or grid.size(1) < order + 2:
+        return (
+            f"expected a 2-D (in_features, num_knots >= {order + 2}) grid, got {tuple(grid.shape)}"
+        )
+    if grid_size is not None and grid.size(1) != grid_size + 2 * order + 1:
+        return (
+            f"expected {grid_size + 2 * order + 1} knots per feature (grid_size {grid_size}, "
+            f"order {order}), got {grid.size(1)}"
+        )
+    if not grid.is_floating_point():
+        return f"expected floating-point knots, got {grid.dtype}"
+    if grid.device.type == "meta" or grid.numel() == 0:
+        return None
+    if not bool(torch.isfinite(grid).all()):
+        bad = int((~torch.isfinite(grid)).sum())
+        return f"{bad} knot(s) are NaN or infinite"
+    if not bool((grid.diff(dim=-1) > 0).all()):
+        return "knots must be strictly increasing along each feature"
+    return None
 
 
 def _padded_grid(grid: Tensor, order: int) -> Tensor:
@@ -117,7 +146,7 @@ def local_basis(
     # Span index j (in padded numbering): t_j <= x < t_{j+1}. searchsorted compares the
     # stored knots exactly, so inputs that sit on a knot land in the right span.
     span = torch.searchsorted(padded_grid, x.t().contiguous(), right=True).t() - 1
-    span = span.clamp_(order, num_knots + order - 2)
+    span = span.clamp(order, num_knots + order - 2)
     low, high = padded_grid[:, order], padded_grid[:, num_knots + order - 1]
     # The last knot is closed, as scipy closes its last interval: for order 0 this makes
     # B_{n-1}(t_{m-1}) = 1; for higher orders every basis is 0 there anyway.
@@ -196,12 +225,12 @@ def uniform_local_basis(
     """
     num_knots = grid.size(1)
     inv_step = 1.0 / (grid[:, 1] - grid[:, 0])
-    position = ((x - grid[:, 0]) * inv_step).clamp_(0, num_knots - 1)
-    span = position.floor().clamp_(max=num_knots - 2)
+    position = ((x - grid[:, 0]) * inv_step).clamp(0, num_knots - 1)
+    span = position.floor().clamp(max=num_knots - 2)
     u = position - span
     # The long clamp only matters for NaN inputs (whose float clamp stays NaN): they get a
     # valid index and NaN values, so their output row is NaN, as it should be.
-    first = span.long().clamp_(0, num_knots - 2) - order
+    first = span.long().clamp(0, num_knots - 2) - order
 
     deriv = None
     if order == 3:
@@ -249,13 +278,13 @@ def dense_from_local(first: Tensor, local: Tensor | list[Tensor], num_bases: int
     functions next to the grid's ends): the scatter goes to a buffer with ``k`` spare
     columns per side, which are then cut off, so no index needs clamping or masking.
     """
-    parts = local if isinstance(local, list) else list(local.unbind(-1))
-    order = len(parts) - 1
+    stacked = torch.stack(local, dim=-1) if isinstance(local, list) else local
+    order = stacked.size(-1) - 1
     rows, in_features = first.shape
-    padded = parts[0].new_zeros(rows, in_features, num_bases + 2 * order)
-    index = (first + order).unsqueeze(-1)
-    for q, part in enumerate(parts):
-        padded.scatter_(-1, index + q, part.unsqueeze(-1))
+    padded = stacked.new_zeros(rows, in_features, num_bases + 2 * order)
+    index = first.unsqueeze(-1) + torch.arange(order, 2 * order + 1, device=first.device)
+    # One out-of-place scatter: autograd, double backward and vmap all have rules for it.
+    padded = padded.scatter(-1, index, stacked)
     return padded[..., order : order + num_bases]
 
 

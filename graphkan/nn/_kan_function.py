@@ -47,8 +47,12 @@ def _use_kernels(x: Tensor, order: int) -> bool:
     )
 
 
-def _tile_rows(rows: int, block_width: int) -> int:
-    """Rows per tile: at most the budget, split evenly (no small leftover tile)."""
+def _tile_rows(rows: int, block_width: int, device: torch.device) -> int:
+    """Rows per tile: at most the budget, split evenly (no small leftover tile). Tiles are
+    for a CPU cache: on other devices (CUDA) the block is one tensor, so each call is one
+    graph of a few large operations instead of thousands of small launches."""
+    if device.type != "cpu":
+        return max(rows, 1)
     budget = max(MIN_TILE_ROWS, TILE_ELEMENTS // max(block_width, 1))
     tiles = max(1, -(-rows // budget))
     return max(1, -(-rows // tiles))
@@ -157,7 +161,7 @@ def _backward_tiles(
     a list that this function empties, so that it is freed as soon as the last tile's block
     gradient exists."""
     weight = weights.pop()
-    rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1))
+    rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1), x.device)
     grad_x = x.new_empty(x.shape) if need_x and rows > tile else None
     grad_weight = None
     for start in range(0, max(rows, 1), tile):
@@ -227,7 +231,7 @@ class KANFunction(torch.autograd.Function):
                 MIN_TILE_ROWS,
             )
         weight = _packed_weight(base_weight, spline_weight, spline_scaler)
-        rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1))
+        rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1), x.device)
         if rows <= tile:
             return _linear(features(x, grid, order, uniform, base, clamp), weight, bias)
         out = x.new_empty(rows, weight.size(0))
@@ -238,12 +242,23 @@ class KANFunction(torch.autograd.Function):
         return out
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
     def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, ...]:
         x, grid, base_weight, spline_weight, spline_scaler = ctx.saved_tensors
         need_x, _, need_base, need_spline, need_scaler, need_bias = ctx.needs_input_grad[:6]
         need_weight = need_base or need_spline or need_scaler
         grad_x = grad_base = grad_spline = grad_scaler = grad_bias = None
+        if torch.is_grad_enabled():
+            # backward(create_graph=True), e.g. a gradient penalty: the gradients must
+            # themselves be differentiable, so they come from torch operations that
+            # autograd records (the kernels below are first order only).
+            grads = differentiable_backward(
+                grad_out, x, grid, base_weight, spline_weight, spline_scaler, ctx.options
+            )
+            wanted = (need_x, need_base, need_spline, need_scaler, need_bias)
+            grad_x, grad_base, grad_spline, grad_scaler, grad_bias = (
+                grad if need else None for grad, need in zip(grads, wanted, strict=True)
+            )
+            return (grad_x, None, grad_base, grad_spline, grad_scaler, grad_bias, None, None, None)
         if ctx.use_kernels:
             order, uniform, _, clamp = ctx.options
             module = _kernels.eager_module()
@@ -292,6 +307,47 @@ class KANFunction(torch.autograd.Function):
         return (grad_x, None, grad_base, grad_spline, grad_scaler, grad_bias, None, None, None)
 
 
+def differentiable_backward(
+    grad_out: Tensor,
+    x: Tensor,
+    grid: Tensor,
+    base_weight: Tensor | None,
+    spline_weight: Tensor,
+    spline_scaler: Tensor | None,
+    options: tuple[int, bool, bool, bool],
+) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None, Tensor]:
+    """The gradients ``(x, w_b, c, w_s, bias)`` of :class:`KANFunction` as torch operations
+    that autograd can differentiate again (second order is exact: the basis derivative is
+    itself a polynomial in ``x``). One untiled graph; only for ``create_graph=True``."""
+    weight = _packed_weight(base_weight, spline_weight, spline_scaler)
+    grad_x = features_grad_x(x, grid, grad_out @ weight, *options)
+    grad_weight = grad_out.t() @ features(x, grid, *options)
+    grad_base, grad_spline, grad_scaler = _unpacked_grad(
+        grad_weight, base_weight, spline_weight, spline_scaler
+    )
+    return grad_x, grad_base, grad_spline, grad_scaler, grad_out.sum(0)
+
+
+def reference_kan_linear(
+    x: Tensor,
+    grid: Tensor,
+    base_weight: Tensor | None,
+    spline_weight: Tensor,
+    spline_scaler: Tensor | None,
+    bias: Tensor | None,
+    order: int,
+    uniform: bool,
+    clamp: bool,
+) -> Tensor:
+    """:class:`KANFunction`'s forward as plain torch operations, differentiated by autograd
+    itself: what torch.func transforms (vmap, grad, jacrev, jvp, ...) and autocast run. It
+    holds the whole block and the basis intermediates for backward, so it costs more memory
+    than the custom function."""
+    base = base_weight is not None
+    weight = _packed_weight(base_weight, spline_weight, spline_scaler)
+    return _linear(features(x, grid, order, uniform, base, clamp), weight, bias)
+
+
 def kan_linear(
     x: Tensor,
     grid: Tensor,
@@ -304,7 +360,14 @@ def kan_linear(
     clamp: bool,
 ) -> Tensor:
     """Apply :class:`KANFunction`: ``x`` (rows, in) -> (rows, out); ``base_weight`` is
-    given only when the base activation (SiLU) is fused into the feature block."""
+    given only when the base activation (SiLU) is fused into the feature block.
+
+    Under a torch.func transform the plain-torch forward runs instead, which every
+    transform can trace; everything else goes through :class:`KANFunction`."""
+    if torch._C._are_functorch_transforms_active():
+        return reference_kan_linear(
+            x, grid, base_weight, spline_weight, spline_scaler, bias, order, uniform, clamp
+        )
     return KANFunction.apply(
         x, grid, base_weight, spline_weight, spline_scaler, bias, order, uniform, clamp
     )

@@ -8,9 +8,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 from torch.nn import Parameter
+from torch.nn.parameter import UninitializedBuffer, UninitializedParameter
 
-from graphkan.functional.bspline import bspline_basis, is_uniform_grid, make_grid
-from graphkan.nn._kan_function import kan_linear
+from graphkan.functional.bspline import bspline_basis, grid_problem, is_uniform_grid, make_grid
+from graphkan.nn._kan_function import kan_linear, reference_kan_linear
 
 _OUT_OF_GRID = ("ignore", "warn", "clamp")
 
@@ -61,8 +62,27 @@ class KANLinear(torch.nn.Module):
     :meth:`update_grid` to move the grid to the data instead. Non-finite inputs are
     never hidden: a NaN or infinite input makes its output row NaN/inf.
 
+    Mixed precision: under :func:`torch.autocast` (CPU or CUDA) the layer behaves like
+    ``nn.Linear``: its matrix product runs in the autocast dtype (float16 or bfloat16) and
+    so does its output, while the B-spline basis is always evaluated in float32 (knot
+    arithmetic in 16 bits would move the basis by up to 1e-2). Parameters stay in their
+    own dtype and receive float32 gradients. Inputs of any floating dtype are accepted
+    there (a float64 input is not autocast, as for every torch operation). This route is
+    plain torch operations differentiated by autograd, not the fused kernels.
+
+    Higher order and transforms: ``backward(create_graph=True)`` gives exact, differentiable
+    gradients (a gradient penalty works; second order is exact), and the layer works
+    under :mod:`torch.func` (``vmap``, ``grad``, ``jacrev``, ``jvp``, ``functional_call``),
+    which trace the same plain-torch route. Only first-order backward uses the kernels.
+
+    Lazy initialisation: ``in_features=-1`` defers the input size to the first call (as
+    PyG's :class:`~torch_geometric.nn.dense.Linear`), which creates the grid and the
+    parameters and calls :meth:`reset_parameters`; loading a state dict into a lazy
+    layer materialises it from the stored shapes. Build the optimiser after that.
+
     Args:
-        in_features (int): Size of each input sample.
+        in_features (int): Size of each input sample, or ``-1`` to infer it from the
+            first input.
         out_features (int): Size of each output sample.
         grid_size (int, optional): Number of grid intervals :math:`G` (default: ``5``).
         spline_order (int, optional): Order :math:`k` of the B-splines (default: ``3``).
@@ -85,6 +105,8 @@ class KANLinear(torch.nn.Module):
             (default: ``0.02``).
         out_of_grid (str, optional): ``"ignore"``, ``"warn"`` or ``"clamp"``, see above
             (default: ``"ignore"``).
+        device (torch.device, optional): Device of the parameters and the grid.
+        dtype (torch.dtype, optional): Floating dtype of the parameters and the grid.
 
     Shapes:
         - **input:** :math:`(*, in)`
@@ -106,15 +128,27 @@ class KANLinear(torch.nn.Module):
         spline_scaler: bool = True,
         grid_eps: float = 0.02,
         out_of_grid: str = "ignore",
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        for name, value in (("in_features", in_features), ("out_features", out_features)):
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if not isinstance(grid_size, int) or grid_size < 1:
+        if not _is_int(in_features) or not (in_features >= 1 or in_features == -1):
+            raise ValueError(
+                f"in_features must be a positive integer (or -1 for lazy), got {in_features!r}"
+            )
+        if not _is_int(out_features) or out_features < 1:
+            raise ValueError(f"out_features must be a positive integer, got {out_features!r}")
+        if not _is_int(grid_size) or grid_size < 1:
             raise ValueError(f"grid_size must be an integer >= 1, got {grid_size!r}")
-        if not isinstance(spline_order, int) or spline_order < 0:
+        if not _is_int(spline_order) or spline_order < 0:
             raise ValueError(f"spline_order must be an integer >= 0, got {spline_order!r}")
+        if dtype is not None and not dtype.is_floating_point:
+            raise TypeError(f"dtype must be a floating-point dtype, got {dtype}")
+        low, high = (float(v) for v in grid_range)
+        if not (math.isfinite(low) and math.isfinite(high) and low < high):
+            raise ValueError(
+                f"grid_range must be finite (low, high) with low < high, got {grid_range!r}"
+            )
         if out_of_grid not in _OUT_OF_GRID:
             raise ValueError(f"out_of_grid must be one of {_OUT_OF_GRID}, got {out_of_grid!r}")
         if not 0.0 <= grid_eps <= 1.0:
@@ -123,7 +157,7 @@ class KANLinear(torch.nn.Module):
         self.out_features = out_features
         self.grid_size = grid_size
         self.spline_order = spline_order
-        self.grid_range = (float(grid_range[0]), float(grid_range[1]))
+        self.grid_range = (low, high)
         self.scale_noise = scale_noise
         self.scale_base = scale_base
         self.scale_spline = scale_spline
@@ -133,18 +167,51 @@ class KANLinear(torch.nn.Module):
             base_activation = base_activation()
         self.base_activation = base_activation
 
-        self.register_buffer("grid", make_grid(in_features, grid_size, spline_order, grid_range))
-        self.base_weight = Parameter(torch.empty(out_features, in_features))
-        self.spline_weight = Parameter(torch.empty(out_features, in_features, self.num_bases))
+        factory = {"device": device, "dtype": dtype}
+        lazy = in_features == -1  # shapes come with the first input or a state dict
+
+        def parameter(*shape: int) -> Parameter:
+            if lazy:
+                return UninitializedParameter(**factory)
+            return Parameter(torch.empty(*shape, **factory))
+
+        if lazy:
+            self.register_buffer("grid", UninitializedBuffer(**factory))
+        else:
+            grid = make_grid(in_features, grid_size, spline_order, grid_range, **factory)
+            self.register_buffer("grid", grid)
+        self.base_weight = parameter(out_features, in_features)
+        self.spline_weight = parameter(out_features, in_features, self.num_bases)
         if spline_scaler:
-            self.spline_scaler = Parameter(torch.empty(out_features, in_features))
+            self.spline_scaler = parameter(out_features, in_features)
         else:
             self.register_parameter("spline_scaler", None)
         if bias:
-            self.bias = Parameter(torch.empty(out_features))
+            self.bias = Parameter(torch.empty(out_features, **factory))
         else:
             self.register_parameter("bias", None)
-        self.reset_parameters()
+        self._uniform = True
+        if not self.is_lazy:
+            self.reset_parameters()
+
+    @property
+    def is_lazy(self) -> bool:
+        """Whether the input size is still unknown (``in_features=-1`` before the first call)."""
+        return isinstance(self.spline_weight, UninitializedParameter)
+
+    def _materialize(self, in_features: int) -> None:
+        """Give a lazy layer its input size: create the grid and parameters, initialise."""
+        # Parameters made inside torch.inference_mode() would be inference tensors, which
+        # a later training step could not update: create normal tensors in any mode.
+        with torch.inference_mode(False), torch.no_grad():
+            self.in_features = in_features
+            shape = (self.out_features, in_features)
+            self.base_weight.materialize(shape)
+            self.spline_weight.materialize((*shape, self.num_bases))
+            if self.spline_scaler is not None:
+                self.spline_scaler.materialize(shape)
+            self.grid.materialize((in_features, self.grid_size + 2 * self.spline_order + 1))
+            self.reset_parameters()
 
     @property
     def num_bases(self) -> int:
@@ -153,9 +220,18 @@ class KANLinear(torch.nn.Module):
 
     def reset_parameters(self) -> None:
         r"""Re-initialise all parameters and reset the grid to ``grid_range``."""
+        if self.is_lazy:
+            return  # initialised when the input size is known
         with torch.no_grad():
             self.grid.copy_(
-                make_grid(self.in_features, self.grid_size, self.spline_order, self.grid_range)
+                make_grid(
+                    self.in_features,
+                    self.grid_size,
+                    self.spline_order,
+                    self.grid_range,
+                    dtype=self.grid.dtype,
+                    device=self.grid.device,
+                )
             )
         self._uniform = True
         bound = 1.0 / math.sqrt(self.in_features)
@@ -177,16 +253,23 @@ class KANLinear(torch.nn.Module):
             return self.spline_weight
         return self.spline_weight * self.spline_scaler.unsqueeze(-1)
 
-    def _check_input(self, x: Tensor) -> None:
+    def _check_input(self, x: Tensor, autocast: bool = False) -> None:
         if not isinstance(x, Tensor):
             raise TypeError(f"KANLinear expects a torch.Tensor, got {type(x).__name__}")
+        if self.is_lazy and x.dim() >= 1 and x.size(-1) >= 1:
+            self._materialize(x.size(-1))
         if x.dim() < 1 or x.size(-1) != self.in_features:
             raise ValueError(
                 f"KANLinear expects inputs of shape (..., {self.in_features}), got {tuple(x.shape)}"
             )
         if not x.is_floating_point():
             raise TypeError(f"KANLinear expects a floating-point input, got {x.dtype}")
-        if x.dtype != self.spline_weight.dtype:
+        if x.device != self.spline_weight.device:
+            raise ValueError(
+                f"KANLinear's parameters are on {self.spline_weight.device} but the input is "
+                f"on {x.device}: move one to the other (e.g. layer.to(x.device))"
+            )
+        if not autocast and x.dtype != self.spline_weight.dtype:
             raise TypeError(
                 f"KANLinear has {self.spline_weight.dtype} parameters but got a {x.dtype} "
                 "input: convert one to the other (e.g. layer.to(x.dtype))"
@@ -198,9 +281,12 @@ class KANLinear(torch.nn.Module):
         Args:
             x (torch.Tensor): Inputs of shape ``(..., in_features)``.
         """
-        self._check_input(x)
+        autocast_dtype = _autocast_dtype(x)
+        self._check_input(x, autocast=autocast_dtype is not None)
         shape = x.shape
         x = x.reshape(-1, self.in_features)
+        if autocast_dtype is not None:
+            return self._autocast_forward(x).reshape(*shape[:-1], self.out_features)
         k = self.spline_order
         if self.out_of_grid == "warn" and not torch.compiler.is_compiling():
             low, high = self.grid[:, k], self.grid[:, -k - 1]
@@ -242,6 +328,33 @@ class KANLinear(torch.nn.Module):
             )
         return out.reshape(*shape[:-1], self.out_features)
 
+    def _autocast_forward(self, x: Tensor) -> Tensor:
+        """The layer under autocast: basis in float32 (at least), products autocast."""
+        basis_dtype = torch.promote_types(self.spline_weight.dtype, torch.float32)
+        x = x.to(basis_dtype)
+        grid = self.grid.to(basis_dtype)
+        base_weight, bias = self.base_weight, self.bias
+        if not isinstance(self.base_activation, torch.nn.SiLU):
+            # The separate base branch: a plain linear layer, which autocast handles.
+            base = F.linear(self.base_activation(x), base_weight, bias)
+            base_weight = bias = None
+        else:
+            base = None
+        # The products inside (addmm, mm) are on autocast's lower-precision list, so they
+        # run in the autocast dtype; the elementwise basis arithmetic stays in float32.
+        out = reference_kan_linear(
+            x,
+            grid,
+            base_weight,
+            self.spline_weight,
+            self.spline_scaler,
+            bias,
+            self.spline_order,
+            self._uniform,
+            self.out_of_grid == "clamp",
+        )
+        return out if base is None else base + out
+
     # ------------------------------------------------------------------ grids
     def _spline_values(self, x: Tensor, grid: Tensor, coefficients: Tensor) -> Tensor:
         """Per-edge spline values ``sum_i c[o,p,i] B_i(x[r,p])`` as ``(in, rows, out)``."""
@@ -253,9 +366,7 @@ class KANLinear(torch.nn.Module):
         old = self._spline_values(points, self.grid.double(), self.spline_weight.double())
         basis = bspline_basis(points, new_grid, self.spline_order, check=False)
         design = basis.permute(1, 0, 2)  # (in, rows, n)
-        # gelsd is rank-revealing: spans without data get the minimum-norm (zero) fit.
-        solution = torch.linalg.lstsq(design, old, driver="gelsd").solution  # (in, n, out)
-        return solution.permute(2, 0, 1)
+        return _min_norm_lstsq(design, old).permute(2, 0, 1)  # (out, in, n)
 
     @torch.no_grad()
     def update_grid(self, x: Tensor, margin: float = 0.01) -> None:
@@ -286,11 +397,12 @@ class KANLinear(torch.nn.Module):
         points = x.detach().reshape(-1, self.in_features).double()
         if points.size(0) < 2:
             raise ValueError(f"update_grid needs at least 2 samples, got {points.size(0)}")
-        if not bool(torch.isfinite(points).all()):
+        if points.device.type != "meta" and not bool(torch.isfinite(points).all()):
             raise ValueError("update_grid got non-finite inputs")
         g, k = self.grid_size, self.spline_order
         ordered = points.sort(dim=0).values
-        quantile_index = torch.linspace(0, points.size(0) - 1, g + 1).round().long()
+        device = points.device
+        quantile_index = torch.linspace(0, points.size(0) - 1, g + 1, device=device).round().long()
         adaptive = ordered[quantile_index].t()  # (in, G + 1)
         low, high = ordered[0] - margin, ordered[-1] + margin
         # A constant feature still needs a grid of positive width.
@@ -298,11 +410,11 @@ class KANLinear(torch.nn.Module):
         centre, half = (low + high) / 2, torch.maximum(high - low, min_width) / 2
         low, high = centre - half, centre + half
         step = ((high - low) / g).unsqueeze(1)
-        uniform = low.unsqueeze(1) + step * torch.arange(g + 1, dtype=torch.float64)
+        uniform = low.unsqueeze(1) + step * torch.arange(g + 1, dtype=torch.float64, device=device)
         interior = self.grid_eps * uniform + (1 - self.grid_eps) * adaptive
         # Enforce strictly increasing knots (ties in the quantiles when grid_eps == 0).
         gap = 1e-3 * step
-        offsets = gap * torch.arange(g + 1, dtype=torch.float64)
+        offsets = gap * torch.arange(g + 1, dtype=torch.float64, device=device)
         interior = torch.cummax(interior - offsets, dim=1).values + offsets
         new_grid = self._extend_knots(interior, step, k)
         self._replace(new_grid, self._refit(points, new_grid))
@@ -322,16 +434,19 @@ class KANLinear(torch.nn.Module):
         """
         if not isinstance(new_grid_size, int) or new_grid_size < 1:
             raise ValueError(f"new_grid_size must be an integer >= 1, got {new_grid_size!r}")
+        if self.is_lazy:
+            raise RuntimeError("extend_grid needs the input size: call the layer once first")
         g, k = self.grid_size, self.spline_order
         old_interior = self.grid[:, k : k + g + 1].double()
-        position = torch.linspace(0, g, new_grid_size + 1, dtype=torch.float64)
+        device = old_interior.device
+        position = torch.linspace(0, g, new_grid_size + 1, dtype=torch.float64, device=device)
         left = position.floor().long().clamp(max=g - 1)
         frac = position - left
         interior = old_interior[:, left] * (1 - frac) + old_interior[:, left + 1] * frac
         steps = (interior[:, 1:2] - interior[:, :1], interior[:, -1:] - interior[:, -2:-1])
         new_grid = self._extend_knots(interior, steps, k)
         samples = 8 * (new_grid_size + k) + 1
-        t = torch.linspace(0, 1, samples, dtype=torch.float64).unsqueeze(0)
+        t = torch.linspace(0, 1, samples, dtype=torch.float64, device=device).unsqueeze(0)
         points = (old_interior[:, :1] + t * (old_interior[:, -1:] - old_interior[:, :1])).t()
         coefficients = self._refit(points.contiguous(), new_grid)
         self.grid_size = new_grid_size
@@ -340,14 +455,14 @@ class KANLinear(torch.nn.Module):
     @staticmethod
     def _extend_knots(interior: Tensor, step: Tensor | tuple[Tensor, Tensor], k: int) -> Tensor:
         left_step, right_step = step if isinstance(step, tuple) else (step, step)
-        ramp = torch.arange(1, k + 1, dtype=interior.dtype)
+        ramp = torch.arange(1, k + 1, dtype=interior.dtype, device=interior.device)
         left = interior[:, :1] - left_step * ramp.flip(0)
         right = interior[:, -1:] + right_step * ramp
         return torch.cat([left, interior, right], dim=1)
 
     def _apply(self, fn, recurse=True):  # type: ignore[override]
         super()._apply(fn, recurse)
-        if getattr(self, "_uniform", False):
+        if getattr(self, "_uniform", False) and not self.is_lazy:
             # A cast (float32 -> float64, say) keeps the float32-rounded knots, which are
             # no longer equally spaced in the new dtype: re-space them exactly, so the
             # uniform and the general basis keep agreeing to rounding.
@@ -359,16 +474,33 @@ class KANLinear(torch.nn.Module):
                 grid.copy_(first + step * index)
         return self
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ) -> None:
+        grid = state_dict.get(prefix + "grid")
+        if isinstance(grid, Tensor):
+            if self.is_lazy and grid.dim() == 2:
+                self._materialize(grid.size(0))
+            # A grid with a NaN or unordered knots would give finite nonsense: refuse it.
+            problem = grid_problem(grid, self.spline_order, self.grid_size)
+            if problem is not None:
+                error_msgs.append(f"{prefix}grid: {problem}")
+                return
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
         # A loaded grid may come from update_grid: re-detect which basis path applies.
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-        self._uniform = is_uniform_grid(self.grid)
+        if not self.is_lazy:
+            self._uniform = self.grid.device.type != "meta" and is_uniform_grid(self.grid)
 
     def _replace(self, grid: Tensor, coefficients: Tensor) -> None:
         like = self.spline_weight
-        self.grid = grid.to(dtype=self.grid.dtype, device=self.grid.device).contiguous()
-        self._uniform = is_uniform_grid(self.grid)
-        coefficients = coefficients.to(dtype=like.dtype, device=like.device).contiguous()
+        # Under torch.inference_mode() new tensors would be inference tensors, which a later
+        # training step could neither save for backward nor update: make normal ones.
+        with torch.inference_mode(False):
+            self.grid = grid.to(dtype=self.grid.dtype, device=self.grid.device).clone()
+            coefficients = coefficients.to(dtype=like.dtype, device=like.device).clone()
+        self._uniform = self.grid.device.type != "meta" and is_uniform_grid(self.grid)
         if coefficients.shape == like.shape:
             like.copy_(coefficients)
         else:
@@ -428,7 +560,47 @@ class KANLinear(torch.nn.Module):
         return xs, base + spline
 
     def __repr__(self) -> str:
+        extras = ""
+        if self.grid_range != (-1.0, 1.0):
+            extras += f", grid_range={self.grid_range}"
+        if not isinstance(self.base_activation, torch.nn.SiLU):
+            extras += f", base_activation={self.base_activation!r}"
+        if self.out_of_grid != "ignore":
+            extras += f", out_of_grid={self.out_of_grid!r}"
+        if self.bias is None:
+            extras += ", bias=False"
         return (
             f"{self.__class__.__name__}({self.in_features}, {self.out_features}, "
-            f"grid_size={self.grid_size}, spline_order={self.spline_order})"
+            f"grid_size={self.grid_size}, spline_order={self.spline_order}{extras})"
         )
+
+
+def _is_int(value: object) -> bool:
+    # bool is an int subclass: grid_size=True must not pass as 1.
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _autocast_dtype(x: Tensor) -> torch.dtype | None:
+    """The autocast dtype in force for ``x``'s device, or ``None`` (float64 is never cast)."""
+    if not isinstance(x, Tensor):
+        return None  # _check_input names the problem
+    device_type = x.device.type
+    if device_type not in ("cpu", "cuda", "xpu", "mps") or x.dtype == torch.float64:
+        return None
+    if not torch.is_autocast_enabled(device_type):
+        return None
+    return torch.get_autocast_dtype(device_type)
+
+
+def _min_norm_lstsq(design: Tensor, target: Tensor) -> Tensor:
+    """The minimum-norm least-squares solution of ``design @ X = target`` (batched), by SVD.
+
+    Rank-revealing like LAPACK's gelsd (spans without data get a zero fit instead of
+    noise), and it runs on every device: torch's CUDA lstsq offers only the QR driver,
+    which assumes full rank.
+    """
+    u, sigma, vh = torch.linalg.svd(design, full_matrices=False)
+    finfo = torch.finfo(sigma.dtype)
+    cutoff = sigma.amax(dim=-1, keepdim=True) * finfo.eps * max(design.shape[-2:])
+    inverse = torch.where(sigma > cutoff, 1.0 / sigma.clamp_min(finfo.tiny), 0.0)
+    return vh.mT @ (inverse.unsqueeze(-1) * (u.mT @ target))
