@@ -146,10 +146,17 @@ def test_memo_follows_graph_changes_and_s():
     module.s = 0.9
     expected = torch.from_numpy(numpy_propagation(edge_index.numpy(), np.ones(8), 5, 0.9)).float()
     torch.testing.assert_close(module(x, edge_index), expected @ x)
-    weight = torch.rand(8)
-    changed = module(x, edge_index, weight)
-    weight.mul_(2.0)  # scaling all weights leaves Â unchanged; shows the recompute path
-    torch.testing.assert_close(module(x, edge_index, weight), changed)
+    # An in-place edit of the weights that changes Â (scaling all of them would not: the
+    # normalisation cancels a common factor), so a memo that missed it would be stale.
+    weight = torch.rand(8) + 0.5
+    stale = numpy_propagation(edge_index.numpy(), weight.numpy(), 5, 0.9)
+    torch.testing.assert_close(module(x, edge_index, weight), torch.from_numpy(stale).float() @ x)
+    weight[:4].mul_(3.0)
+    expected = numpy_propagation(edge_index.numpy(), weight.numpy(), 5, 0.9)
+    assert np.abs(expected - stale).max() > 0.05  # Â did change
+    torch.testing.assert_close(
+        module(x, edge_index, weight), torch.from_numpy(expected).float() @ x
+    )
 
 
 def test_cached_reuses_the_first_graph():
@@ -241,3 +248,125 @@ def test_non_finite_features():
             assert torch.isnan(out[0]).all()
         else:
             assert torch.isfinite(out[0, 3:]).all()
+
+
+CUDA = pytest.param(
+    "cuda",
+    marks=pytest.mark.skipif(
+        not torch.cuda.is_available(), reason="no CUDA device on this machine"
+    ),
+)
+DEVICES = ["cpu", CUDA]
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("method", METHODS)
+def test_half_precision_on_every_path(method, dtype):
+    """CPU torch.sparse has no half CSR product: the sparse path computes in float32."""
+    torch.manual_seed(0)
+    edge_index = torch.randint(0, 9, (2, 30))
+    module = SpectralModulation(0.3, method=method)
+    for shape in ((9, 4), (2, 9, 4)):
+        x = torch.randn(shape).to(dtype).requires_grad_()
+        out = module(x, edge_index)
+        assert out.dtype == dtype
+        expected = module(x.detach().double(), edge_index)
+        torch.testing.assert_close(out.double(), expected, atol=0.05, rtol=0.02)
+        out.sum().backward()
+        assert x.grad.dtype == dtype and torch.isfinite(x.grad).all()
+
+
+@pytest.mark.parametrize("method", ["auto", *METHODS])
+def test_autocast_runs_every_path_in_the_input_dtype(method):
+    """Propagation is not an autocast op: same dtype and values as without autocast on
+    every path, and an operator memoised under autocast serves later fp32 calls."""
+    torch.manual_seed(0)
+    edge_index = torch.randint(0, 300, (2, 900))  # > 256 nodes: "auto" takes sparse
+    module = SpectralModulation(0.3, method=method)
+    x = torch.randn(2, 300, 4, requires_grad=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = module(x, edge_index)
+        half = module(x.detach().bfloat16(), edge_index)
+    assert out.dtype == torch.float32 and half.dtype == torch.bfloat16
+    out.sum().backward()
+    assert x.grad.dtype == torch.float32
+    expected = SpectralModulation(0.3, method=method)(x.detach(), edge_index)
+    torch.testing.assert_close(out, expected)
+    torch.testing.assert_close(module(x.detach(), edge_index), expected)  # memo after autocast
+
+
+@pytest.mark.parametrize("method", ["auto", *METHODS])
+def test_forward_and_backward_on_the_meta_device(method):
+    """No tensor of the computation is made on the CPU or read back to the host."""
+    edge_index = torch.randint(0, 300, (2, 900), device="meta")
+    module = SpectralModulation(method=method)
+    for shape in ((300, 4), (2, 300, 4)):
+        x = torch.empty(shape, device="meta", requires_grad=True)
+        out = module(x, edge_index)
+        assert out.device.type == "meta" and out.shape == shape
+        out.sum().backward()
+        assert x.grad.device.type == "meta" and x.grad.shape == shape
+    if method != "sparse":  # learnable edge weights and modulation
+        weight = torch.empty(900, device="meta", requires_grad=True)
+        modulation = torch.empty(900, device="meta", requires_grad=True)
+        module(x, edge_index, weight, edge_modulation=modulation).sum().backward()
+        assert weight.grad.device.type == "meta" and modulation.grad.shape == (900,)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_on_every_device(method, device):
+    """Everything stays on the input's device; values match the float64 reference."""
+    torch.manual_seed(0)
+    n = 9
+    edge_index = torch.randint(0, n, (2, 30))
+    weights = torch.rand(30, dtype=torch.float64) + 0.1
+    expected = numpy_propagation(edge_index.numpy(), weights.numpy(), n, 0.3, self_loops=True)
+    x = torch.randn(2, n, 3, dtype=torch.float64)
+    module = SpectralModulation(0.3, add_self_loops=True, method=method)
+    xd = x.to(device, copy=True).requires_grad_()
+    out = module(xd, edge_index.to(device), weights.to(device))
+    assert out.device == xd.device
+    np.testing.assert_allclose(out.detach().cpu().numpy(), expected @ x.numpy(), atol=1e-10)
+    out.sum().backward()
+    assert xd.grad.device == xd.device
+
+
+def test_repr_shows_the_settings():
+    module = SpectralModulation(0.3, normalize=False, add_self_loops=True, cached=True)
+    assert repr(module) == (
+        "SpectralModulation(s=0.3, method='auto', normalize=False, add_self_loops=True, "
+        "cached=True)"
+    )
+
+
+@pytest.mark.parametrize("method", ["auto", *METHODS])
+def test_explain_mask_scales_every_input_edge(method):
+    """Under PyG's set_masks every path propagates with the masked weights m_e Â_e, the
+    added self-loops unmasked, an input self-loop masked like any edge."""
+    from torch_geometric.explain.algorithm.utils import clear_masks, set_masks
+
+    torch.manual_seed(0)
+    n = 7
+    edge_index = torch.cat([path_graph(n), torch.tensor([[2], [2]])], dim=1)  # one loop
+    num_edges = edge_index.size(1)
+    x = torch.randn(n, 3, dtype=torch.float64)
+    module = SpectralModulation(0.4, add_self_loops=True, method=method)
+    graph = module.normalized_graph(x, edge_index)
+    mask = torch.rand(num_edges, dtype=torch.float64, requires_grad=True)
+    set_masks(module, mask, edge_index, apply_sigmoid=False)
+    out = module(x, edge_index)
+    clear_masks(module)
+    # The reference: the same graph with its input edges' weights scaled by the mask.
+    scaled = graph.weight * torch.cat([mask, torch.ones(graph.weight.numel() - num_edges)])
+    adjacency = torch.zeros(n, n, dtype=torch.float64).index_put(
+        (graph.col, graph.row), scaled, accumulate=True
+    )
+    expected = ((1 - 0.4) * adjacency + 0.4 * adjacency @ adjacency) @ x
+    torch.testing.assert_close(out, expected)
+    out.sum().backward()
+    assert mask.grad is not None and (mask.grad != 0).all()
+    torch.testing.assert_close(module(x, edge_index), module.propagation_matrix(x, edge_index) @ x)
+    set_masks(module, torch.ones(3), edge_index)
+    with pytest.raises(ValueError, match="the edge mask has 3 entries, but the graph has 13"):
+        module(x, edge_index)
