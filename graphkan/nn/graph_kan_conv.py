@@ -165,6 +165,20 @@ class GraphKANConv(torch.nn.Module):
         ):
             torch.nn.init.zeros_(self.modulation)
 
+    def _save_to_state_dict(self, destination: dict, prefix: str, keep_vars: bool) -> None:
+        # An uninitialised modulation cannot be detached: save it as it is (as torch's
+        # LazyModuleMixin and PyG's lazy Linear do), so a layer that never ran saves too.
+        modulation = self.modulation
+        if not isinstance(modulation, UninitializedParameter):
+            super()._save_to_state_dict(destination, prefix, keep_vars)
+            return
+        self._parameters["modulation"] = None  # skipped by the default (keeps the order)
+        try:
+            super()._save_to_state_dict(destination, prefix, keep_vars)
+        finally:
+            self._parameters["modulation"] = modulation
+        destination[prefix + "modulation"] = modulation
+
     def _load_from_state_dict(
         self,
         state_dict: dict,
