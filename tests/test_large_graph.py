@@ -10,7 +10,12 @@ import torch
 from examples.large_graph.__main__ import main
 from examples.large_graph.graph import GraphSpec, contextual_sbm, normalized_adjacency
 from examples.large_graph.loader import KHopCollate
-from examples.large_graph.models import build_model, count_parameters, width_for_parameters
+from examples.large_graph.models import (
+    build_model,
+    count_parameters,
+    to_model_graph,
+    width_for_parameters,
+)
 from examples.large_graph.train import exact_hops
 
 
@@ -44,7 +49,10 @@ def test_khop_batches_equal_full_batch(small_graph, name):
     x = data.x.double()
     weight = weight.double()
     with torch.no_grad():
-        full = model(x, edge_index, weight)
+        full_edges = model(x, edge_index, weight)
+        # The model's own graph form (GCN: a CSR adj_t) gives what the edge list gives.
+        full = model(x, *to_model_graph(model, edge_index, weight, data.num_nodes))
+        torch.testing.assert_close(full, full_edges, rtol=1e-10, atol=1e-10)
         seeds = torch.tensor([3, 50, 51, 399])
         hops = exact_hops(model, 2)
         assert hops == (4 if name == "graphkan" else 2)
@@ -52,13 +60,14 @@ def test_khop_batches_equal_full_batch(small_graph, name):
             edge_index, weight, data.num_nodes, hops
         )(list(seeds))
         assert nodes.numel() < data.num_nodes  # a real subgraph, not the whole graph
-        batch = model(x[nodes], sub_index, sub_weight)[targets]
+        batch = model(x[nodes], *to_model_graph(model, sub_index, sub_weight,
+                                                nodes.numel()))[targets]
         torch.testing.assert_close(batch, full[seeds], rtol=1e-10, atol=1e-10)
         # One hop too few, or the subgraph's own degrees, change the outputs.
         nodes2, idx2, w2, t2 = KHopCollate(edge_index, weight, data.num_nodes, hops - 1)(
             list(seeds)
         )
-        short = model(x[nodes2], idx2, w2)[t2]
+        short = model(x[nodes2], *to_model_graph(model, idx2, w2, nodes2.numel()))[t2]
         assert not torch.allclose(short, full[seeds], atol=1e-6)
         _, local_w = normalized_adjacency(sub_index, nodes.numel(), self_loops=False)
         if not loops:

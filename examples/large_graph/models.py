@@ -9,22 +9,29 @@ full-batch only.
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from torch import Tensor, nn
 from torch_geometric.nn import GCNConv, SGConv
+from torch_geometric.utils import to_torch_csr_tensor
 
 from graphkan.nn import GraphKANConv
 
 __all__ = ["GraphKANNet", "GCNNet", "SGCNet", "MLPNet", "build_model", "count_parameters",
-           "MODEL_NAMES", "width_for_parameters"]
+           "MODEL_NAMES", "to_model_graph", "width_for_parameters"]
 
 MODEL_NAMES = ("graphkan", "gcn", "sgconv", "mlp")
 
 
 class GraphKANNet(nn.Module):
-    """``num_layers`` GraphKANConv layers (``H' = KAN(P H + H)``), LayerNorm between them."""
+    """``num_layers`` GraphKANConv layers (``H' = KAN(P H + H)``), LayerNorm between them.
+
+    GraphKANConv takes the ``edge_index`` and builds its own CSR operator once (memoised).
+    """
 
     needs_self_loops = False
+    graph_format = "edges"
 
     def __init__(self, in_channels: int, hidden: int, out_channels: int, num_layers: int = 2,
                  s: float = 0.2, grid_size: int = 5) -> None:
@@ -45,9 +52,15 @@ class GraphKANNet(nn.Module):
 
 
 class GCNNet(nn.Module):
-    """``num_layers`` GCNConv layers with ReLU between them."""
+    """``num_layers`` GCNConv layers with ReLU between them.
+
+    The graph goes in as a torch.sparse CSR ``adj_t`` (PyG's memory-efficient input: one
+    sparse product per layer). With an ``edge_index`` PyG materialises an ``E x hidden``
+    message tensor, which at 12M edges and the equal-parameter width (629) is 30 GB.
+    """
 
     needs_self_loops = True
+    graph_format = "csr"
 
     def __init__(self, in_channels: int, hidden: int, out_channels: int, num_layers: int = 2
                  ) -> None:
@@ -69,6 +82,7 @@ class SGCNet(nn.Module):
     """``SGConv(in, hidden, K)`` (cached ``Â^K X``), ReLU, ``Linear(hidden, out)``."""
 
     needs_self_loops = None  # the raw graph: SGConv normalises (with self-loops) itself
+    graph_format = "edges"
 
     def __init__(self, in_channels: int, hidden: int, out_channels: int, hops: int = 4) -> None:
         super().__init__()
@@ -83,6 +97,7 @@ class MLPNet(nn.Module):
     """No propagation at all: what a node's own features say (the baseline)."""
 
     needs_self_loops = False
+    graph_format = "edges"
 
     def __init__(self, in_channels: int, hidden: int, out_channels: int) -> None:
         super().__init__()
@@ -91,6 +106,18 @@ class MLPNet(nn.Module):
 
     def forward(self, x: Tensor, edge_index: Tensor, edge_weight: Tensor | None) -> Tensor:
         return self.net(x)
+
+
+def to_model_graph(model: nn.Module, edge_index: Tensor, edge_weight: Tensor | None,
+                   num_nodes: int) -> tuple[Tensor, Tensor | None]:
+    """The graph in the form ``model`` takes: the edge list, or a CSR ``adj_t``."""
+    if getattr(model, "graph_format", "edges") == "edges":
+        return edge_index, edge_weight
+    # adj_t[i, j] carries j's message to i: rows are targets (edge_index[1]).
+    with warnings.catch_warnings():  # torch's "CSR is in beta" and invariant-check notices
+        warnings.simplefilter("ignore", UserWarning)
+        adj_t = to_torch_csr_tensor(edge_index.flip(0), edge_weight, size=(num_nodes, num_nodes))
+    return adj_t, None
 
 
 def count_parameters(model: nn.Module) -> int:

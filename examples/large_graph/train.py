@@ -18,7 +18,12 @@ from torch import Tensor, nn
 
 from examples.large_graph.graph import normalized_adjacency
 from examples.large_graph.loader import khop_loader, neighbor_loader, neighbor_loader_available
-from examples.large_graph.models import build_model, count_parameters, width_for_parameters
+from examples.large_graph.models import (
+    build_model,
+    count_parameters,
+    to_model_graph,
+    width_for_parameters,
+)
 
 __all__ = ["TrainConfig", "PeakMemory", "GraphInputs", "run_model", "model_variants"]
 
@@ -133,11 +138,22 @@ class GraphInputs:
             else:
                 ei, w = normalized_adjacency(edge_index, self.data.num_nodes, self_loops=loops)
                 self._cache[loops] = (ei.to(self.device), w.to(self.device))
-        return self._cache[loops]
+        key = (loops, getattr(model, "graph_format", "edges"))
+        if key not in self._cache:
+            ei, w = self._cache[loops]
+            self._cache[key] = to_model_graph(model, ei, w, self.data.num_nodes)
+        return self._cache[key]
 
     def nbytes(self) -> int:
         tensors = [self.x, self.y, self.data.edge_index]
-        tensors += [t for pair in self._cache.values() for t in pair if t is not None]
+        for pair in self._cache.values():
+            for t in pair:
+                if t is None:
+                    continue
+                if t.layout == torch.sparse_csr:
+                    tensors += [t.crow_indices(), t.col_indices(), t.values()]
+                else:
+                    tensors.append(t)
         return sum(t.numel() * t.element_size() for t in tensors)
 
 
@@ -285,6 +301,8 @@ def run_model(label: str, name: str, width: int, inputs: GraphInputs, cfg: Train
                 for nodes, sub_index, sub_weight, targets in batches():
                     nodes, sub_index = nodes.to(device), sub_index.to(device)
                     sub_weight = None if sub_weight is None else sub_weight.to(device)
+                    sub_index, sub_weight = to_model_graph(base_model, sub_index, sub_weight,
+                                                           nodes.numel())
                     optimizer.zero_grad(set_to_none=True)
                     with _autocast(device, cfg.autocast):
                         out = model(inputs.x[nodes], sub_index, sub_weight)[targets]
@@ -303,6 +321,10 @@ def run_model(label: str, name: str, width: int, inputs: GraphInputs, cfg: Train
             log(f"  [{label}] epoch {epoch + 1}/{cfg.epochs}: loss {losses[-1]:.4f}, "
                 f"{times[-1]:.3f} s")
     metrics = evaluate(model, inputs, cfg)
+    if rank == 0:
+        print(f"{label}: {statistics.median(times[1:] or times):.3f} s/epoch, peak "
+              f"{memory.peak_bytes / 2**20:.0f} MB, test accuracy {metrics['test_accuracy']:.3f}",
+              flush=True)
     steady = times[1:] if len(times) > 1 else times
     return {
         "model": name,
