@@ -1,52 +1,117 @@
-"""Crash-safe checkpoints.
+"""Crash-safe, checksummed checkpoints.
 
 Saving writes a temporary file next to the target, flushes and fsyncs it, then
 ``os.replace``-s it over the target (atomic on POSIX) and fsyncs the folder: a crash at
-any moment leaves either the old or the new checkpoint, never a torn one. Loading uses
-``torch.load(weights_only=True)``, so a checkpoint cannot execute code; a truncated or
-corrupted file and a model-config mismatch raise :class:`CheckpointError` with the reason.
+any moment leaves either the old or the new checkpoint, never a torn one
+(:func:`examples.pose3d.fileio.atomic_write`). Every tensor's SHA-256 (over its dtype,
+shape and bytes) and one SHA-256 of everything else are stored in the file.
+
+Loading uses ``torch.load(weights_only=True)``, so a checkpoint cannot execute code, and
+then recomputes the checksums: a flipped byte anywhere in a tensor record is a
+:class:`CheckpointError` naming the file and the tensor. A file with pickled code is
+refused as such (it is never run). :func:`check_model_state` compares a checkpoint's
+config with the shapes of the tensors it stores, before a model is built from it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import io
-import os
+import json
+import pickle
 import random
+import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-FORMAT_VERSION = 1
+from examples.pose3d.errors import InputError
+from examples.pose3d.fileio import atomic_write_bytes
+
+#: 2: with checksums (format 1, without them, is refused: it cannot be verified).
+FORMAT_VERSION = 2
+#: Containers nested deeper than this are not a checkpoint of ours.
+MAX_DEPTH = 32
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used: unreadable, corrupted, or for another model."""
+class CheckpointError(InputError):
+    """A checkpoint that cannot be used: unreadable, corrupted, unsafe, or for another model."""
 
 
 def atomic_save(obj: Any, path: str | Path) -> Path:
     """``torch.save`` ``obj`` to ``path`` atomically (temp file + fsync + ``os.replace``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     buffer = io.BytesIO()
     torch.save(obj, buffer)
+    return atomic_write_bytes(path, buffer.getbuffer())
+
+
+def _tensor_digest(t: torch.Tensor) -> str:
+    t = t.detach().cpu().contiguous()
+    digest = hashlib.sha256(f"{t.dtype}{tuple(t.shape)}".encode())
+    if t.numel():
+        digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _walk(obj: Any, path: str, tensors: dict[str, str], depth: int = 0) -> Any:
+    """A canonical, JSON-able description of ``obj``; tensors are replaced by their path
+    and their digests collected in ``tensors``."""
+    if depth > MAX_DEPTH:
+        raise CheckpointError(f"nested more than {MAX_DEPTH} levels deep at {path}")
+    if isinstance(obj, torch.Tensor):
+        tensors[path] = _tensor_digest(obj)
+        return ["T", path]
+    if isinstance(obj, dict):
+        items = sorted(obj.items(), key=lambda kv: (type(kv[0]).__name__, repr(kv[0])))
+        return ["D", [[repr(k), _walk(v, f"{path}.{k}", tensors, depth + 1)] for k, v in items]]
+    if isinstance(obj, (list, tuple)):
+        tag = "L" if isinstance(obj, list) else "U"
+        return [tag, [_walk(v, f"{path}[{i}]", tensors, depth + 1) for i, v in enumerate(obj)]]
+    if obj is None or isinstance(obj, (bool, int, float, str, bytes)):
+        return ["V", type(obj).__name__, repr(obj)]
+    raise CheckpointError(f"unexpected object of type {type(obj).__name__} at {path}")
+
+
+def checksums(state: dict[str, Any]) -> dict[str, Any]:
+    """SHA-256 of every tensor of ``state`` (by path) and of everything else."""
+    tensors: dict[str, str] = {}
+    tree = _walk({k: v for k, v in state.items() if k != "checksums"}, "", tensors)
+    structure = hashlib.sha256(json.dumps(tree).encode()).hexdigest()
+    return {"tensors": tensors, "structure": structure}
+
+
+def verify_checksums(state: dict[str, Any], source: str) -> None:
+    """Raise CheckpointError naming the first tensor whose bytes changed since saving."""
+    stored = state.get("checksums")
+    if (
+        not isinstance(stored, dict)
+        or not isinstance(stored.get("tensors"), dict)
+        or not isinstance(stored.get("structure"), str)
+    ):
+        raise CheckpointError(f"checkpoint {source} has no checksums: it cannot be verified")
     try:
-        with open(tmp, "wb") as fh:
-            fh.write(buffer.getbuffer())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-    return path
+        now = checksums(state)
+    except CheckpointError as exc:
+        raise CheckpointError(f"checkpoint {source} is not a PoseKAN checkpoint: {exc}") from None
+    for name, digest in now["tensors"].items():
+        if stored["tensors"].get(name) != digest:
+            what = "fails its checksum" if name in stored["tensors"] else "has no checksum"
+            raise CheckpointError(
+                f"checkpoint {source} is corrupted: tensor {name.lstrip('.')} {what} "
+                "(its bytes changed after it was saved)"
+            )
+    missing = sorted(set(stored["tensors"]) - set(now["tensors"]))
+    if missing:
+        raise CheckpointError(
+            f"checkpoint {source} is corrupted: tensor {missing[0].lstrip('.')} is missing"
+        )
+    if stored["structure"] != now["structure"]:
+        raise CheckpointError(
+            f"checkpoint {source} is corrupted: its non-tensor content (config, epoch, "
+            "history, ...) fails its checksum"
+        )
 
 
 def rng_state() -> dict[str, Any]:
@@ -109,6 +174,7 @@ def save_checkpoint(
         "rng": rng_state(),
         "extra": dict(extra or {}),
     }
+    state["checksums"] = checksums(state)
     return atomic_save(state, path)
 
 
@@ -132,22 +198,50 @@ def load_checkpoint(
         raise CheckpointError(f"checkpoint {path} is empty (0 bytes): the file is truncated")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
+    except RecursionError:
+        raise CheckpointError(f"checkpoint {path} is nested too deeply to be ours") from None
     except Exception as exc:  # torch raises several types for torn/garbage files
+        found = re.search(r"GLOBAL (\S+)", str(exc))
+        if isinstance(exc, pickle.UnpicklingError) and found:  # weights_only refused it
+            raise CheckpointError(
+                f"checkpoint {path} is refused: it holds a pickled reference to "
+                f"{found.group(1)}, which could run code (a checkpoint holds only tensors "
+                "and plain data); nothing of it was run"
+            ) from None
         raise CheckpointError(
             f"checkpoint {path} is corrupted or truncated and cannot be read "
-            f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
-        ) from exc
+            f"({type(exc).__name__}: {_torch_reason(exc)})"
+        ) from None
     required = ("format_version", "epoch", "config", "model")
     if not isinstance(state, dict) or any(k not in state for k in required):
         raise CheckpointError(f"{path} is not a PoseKAN checkpoint: expected keys {required}")
     if state["format_version"] != FORMAT_VERSION:
         raise CheckpointError(
-            f"{path} has checkpoint format {state['format_version']}, "
-            f"this code reads format {FORMAT_VERSION}"
+            f"{path} has checkpoint format {state['format_version']!r}, this code reads "
+            f"format {FORMAT_VERSION} (checksummed; format 1 files cannot be verified: "
+            "retrain or re-save them)"
         )
+    verify_checksums(state, str(path))
+    types = {"epoch": int, "config": dict, "model": dict}
+    for key, kind in types.items():
+        if not isinstance(state[key], kind) or isinstance(state[key], bool):
+            raise CheckpointError(
+                f"{path} is not a PoseKAN checkpoint: {key!r} must be a {kind.__name__}, got "
+                f"{type(state[key]).__name__}"
+            )
+    if not all(isinstance(v, torch.Tensor) for v in state["model"].values()):
+        raise CheckpointError(f"{path} is not a PoseKAN checkpoint: 'model' must hold tensors")
     if expected_model_config is not None:
         check_config_match(state["config"], expected_model_config, source=str(path))
     return state
+
+
+def _torch_reason(exc: BaseException) -> str:
+    """torch's reason for a failed load, without its advice to turn weights_only off."""
+    advice = ("weights_only", "Weights only", "trusted source", "documentation", "file an issue")
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    kept = [ln for ln in lines if not any(a in ln for a in advice)]
+    return kept[0] if kept else "unreadable"
 
 
 def check_config_match(saved: dict[str, Any], expected: dict[str, Any], source: str = "") -> None:
@@ -169,3 +263,82 @@ def load_model_weights(model: torch.nn.Module, state: dict[str, Any], source: st
         model.load_state_dict(state["model"], strict=True)
     except RuntimeError as exc:
         raise CheckpointError(f"checkpoint {source} does not fit this model: {exc}") from exc
+
+
+def _reference_shapes(config: Any, hidden: int) -> dict[str, tuple[torch.Size, torch.dtype]]:
+    """Tensor shapes of a one-block model with ``hidden`` channels (cheap to build)."""
+    from dataclasses import replace
+
+    from examples.pose3d.model import build_model
+    from examples.pose3d.skeleton import get_skeleton
+
+    small = replace(config, hidden=hidden, num_blocks=1, layers_per_block=1)
+    state = torch.get_rng_state()  # building the references must not shift the seed
+    try:
+        model = build_model(small, get_skeleton(config.num_joints).edge_index())
+    finally:
+        torch.set_rng_state(state)
+    return {k: (v.shape, v.dtype) for k, v in model.state_dict().items()}
+
+
+def expected_model_shapes(config: Any) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """The tensor shapes ``build_model(config)`` has, without building it.
+
+    Two one-block models of 5 and 6 channels give every tensor of a block and how each
+    of its dimensions grows with the channel count; the blocks and their layers are
+    numbered ``blocks.<i>`` and ``layers.<j>``.
+    """
+    a, b = _reference_shapes(config, 5), _reference_shapes(config, 6)
+    out: dict[str, tuple[tuple[int, ...], torch.dtype]] = {}
+    for key, (shape5, dtype) in a.items():
+        shape6 = b[key][0]
+        grow = zip(shape5, shape6, strict=True)
+        shape = tuple(d5 + (d6 - d5) * (config.hidden - 5) for d5, d6 in grow)
+        names = [key]
+        if key.startswith("blocks.0."):
+            names = [f"blocks.{i}.{key[len('blocks.0.'):]}" for i in range(config.num_blocks)]
+        if ".layers.0." in key:
+            names = [
+                n.replace(".layers.0.", f".layers.{j}.")
+                for n in names
+                for j in range(config.layers_per_block)
+            ]
+        for name in names:
+            out[name] = (shape, dtype)
+    return out
+
+
+def check_model_state(config: Any, model_state: dict[str, Any], source: str = "") -> None:
+    """Compare a (validated, bounded) config with the tensors a checkpoint stores.
+
+    Called before the model is built: a config that asks for a model other than the one
+    whose weights the file holds (more blocks, wider layers) is refused here, so that a
+    hostile file cannot make the loader allocate more than the file itself holds.
+    """
+    expected = expected_model_shapes(config)
+    missing = [k for k in expected if k not in model_state]
+    unexpected = [k for k in model_state if k not in expected]
+    wrong = [
+        f"{k}: stored {tuple(model_state[k].shape)}, config needs {expected[k][0]}"
+        for k in expected
+        if k in model_state and tuple(model_state[k].shape) != expected[k][0]
+    ]
+    wrong += [
+        f"{k}: stored {model_state[k].dtype}, expected {expected[k][1]}"
+        for k in expected
+        if k in model_state and model_state[k].dtype != expected[k][1]
+    ]
+    if missing or unexpected or wrong:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} tensor(s) missing (e.g. {missing[0]})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected tensor(s) (e.g. {unexpected[0]})")
+        if wrong:
+            parts.append(f"{len(wrong)} of another shape or type (e.g. {wrong[0]})")
+        raise CheckpointError(
+            f"checkpoint {source}: its config (hidden={config.hidden}, num_blocks="
+            f"{config.num_blocks}, layers_per_block={config.layers_per_block}, grid_size="
+            f"{config.grid_size}, spline_order={config.spline_order}) does not match the "
+            f"tensors it stores: " + "; ".join(parts)
+        )

@@ -8,10 +8,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
+import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
+
+from examples.pose3d.errors import InputError
+from examples.pose3d.fileio import check_run_name, read_json
 
 try:  # Python >= 3.11
     import tomllib
@@ -19,6 +22,40 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     tomllib = None  # type: ignore[assignment]
 
 VARIANTS = ("paper", "official")
+
+#: Options that ``train --resume`` applies when given: they change how the rest of the run
+#: is trained, not what was trained so far. Every other option must equal the run's.
+RESUME_KEYS = (
+    "epochs",
+    "lr",
+    "lr_decay",
+    "lr_decay_every",
+    "batch_size",
+    "max_train_minutes",
+    "eval_batch_size",
+    "threads",
+    "progress",
+)
+
+#: Inclusive bounds of the integer options. The structural ones keep a config (a
+#: checkpoint's included) from asking for a model that would exhaust the machine; the
+#: paper's model is hidden=240, 4 blocks of 5 layers, grid 5, order 3.
+BOUNDS: dict[str, tuple[int, int]] = {
+    "hidden": (1, 2048),
+    "num_blocks": (1, 64),
+    "layers_per_block": (1, 64),
+    "grid_size": (1, 64),
+    "spline_order": (1, 8),
+    "epochs": (1, 1_000_000),
+    "batch_size": (1, 1 << 20),
+    "eval_batch_size": (1, 1 << 20),
+    "lr_decay_every": (1, 1_000_000),
+    "frame_stride": (1, 1_000_000),
+    "max_train_frames": (0, 1 << 40),
+    "max_val_frames": (0, 1 << 40),
+    "threads": (0, 4096),
+    "seed": (0, 2**63 - 1),
+}
 
 #: Keys that fix the model's structure: a checkpoint only loads into a model whose
 #: configuration agrees on all of them.
@@ -95,44 +132,53 @@ class Config:
     preset: str = _opt("paper", "preset the run started from (informational)", "output")
 
     def validate(self) -> Config:
-        """Check ranges and names; raise ValueError naming expected vs received."""
+        """Check types, ranges and names; raise InputError naming expected vs received."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            kind = str(f.type)
+            ok = {
+                "int": isinstance(value, int) and not isinstance(value, bool),
+                "float": isinstance(value, (int, float)) and not isinstance(value, bool),
+                "bool": isinstance(value, bool),
+                "str": isinstance(value, str),
+                "str | None": value is None or isinstance(value, str),
+            }.get(kind, True)
+            if not ok:
+                raise InputError(f"{f.name} must be of type {kind}, got {value!r}")
+            if kind == "float" and not math.isfinite(value):
+                raise InputError(f"{f.name} must be a finite number, got {value!r}")
         if self.variant not in VARIANTS:
-            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+            raise InputError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.learnable_modulation and self.variant != "paper":
-            raise ValueError(
+            raise InputError(
                 "learnable_modulation is an option of the paper variant (the official one "
                 f"always learns its adjacency offset Q), got variant={self.variant!r}"
             )
         if self.num_joints not in (16, 17):
-            raise ValueError(f"num_joints must be 16 or 17, got {self.num_joints}")
-        positive = (
-            "hidden",
-            "num_blocks",
-            "layers_per_block",
-            "grid_size",
-            "spline_order",
-            "epochs",
-            "batch_size",
-            "lr_decay_every",
-            "frame_stride",
-            "eval_batch_size",
-        )
-        for name in positive:
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+            raise InputError(f"num_joints must be 16 or 17, got {self.num_joints}")
+        for name, (low, high) in BOUNDS.items():
+            value = getattr(self, name)
+            if not low <= value <= high:
+                raise InputError(f"{name} must be in [{low}, {high}], got {value}")
         if not 0.0 <= self.s <= 1.0:
-            raise ValueError(f"s must be in [0, 1], got {self.s}")
+            raise InputError(f"s must be in [0, 1], got {self.s}")
         if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+            raise InputError(f"dropout must be in [0, 1), got {self.dropout}")
         if not 0.0 <= self.alpha <= 1.0:
-            raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
+            raise InputError(f"alpha must be in [0, 1], got {self.alpha}")
         if self.lr <= 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+            raise InputError(f"lr must be > 0, got {self.lr}")
+        if self.lr_decay <= 0:
+            raise InputError(f"lr_decay must be > 0, got {self.lr_decay}")
+        if self.max_train_minutes < 0:
+            raise InputError(f"max_train_minutes must be >= 0, got {self.max_train_minutes}")
         if self.val_split == self.test_split:
-            raise ValueError(
+            raise InputError(
                 "val_split must differ from test_split: checkpoints are selected "
                 f"on validation data, got both = {self.val_split!r}"
             )
+        if self.run_name:
+            check_run_name(self.run_name)
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -144,11 +190,13 @@ class Config:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Config:
-        """Build from a mapping; unknown keys raise ValueError (typos must not pass silently)."""
+        """Build from a mapping; unknown keys raise InputError (typos must not pass silently)."""
+        if not isinstance(data, dict):
+            raise InputError(f"a config must be a mapping, got {type(data).__name__}")
         names = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - names)
+        unknown = sorted(set(map(str, data)) - names)
         if unknown:
-            raise ValueError(f"unknown config keys {unknown}; expected a subset of {sorted(names)}")
+            raise InputError(f"unknown config keys {unknown}; expected a subset of {sorted(names)}")
         return cls(**{k: _coerce(cls, k, v) for k, v in data.items()}).validate()
 
 
@@ -157,10 +205,14 @@ def _coerce(cls: type, name: str, value: Any) -> Any:
     if value is None:
         return None
     if kind == "bool" and not isinstance(value, bool):
-        raise TypeError(f"config key {name!r} expects a bool, got {value!r}")
+        raise InputError(f"config key {name!r} expects a bool, got {value!r}")
+    if kind in ("int", "float") and (
+        isinstance(value, bool) or not isinstance(value, (int, float))
+    ):
+        raise InputError(f"config key {name!r} expects a number, got {value!r}")
     if kind == "int":
-        if isinstance(value, bool) or not float(value).is_integer():
-            raise TypeError(f"config key {name!r} expects an int, got {value!r}")
+        if not math.isfinite(value) or not float(value).is_integer():
+            raise InputError(f"config key {name!r} expects an int, got {value!r}")
         return int(value)
     if kind == "float":
         return float(value)
@@ -201,15 +253,20 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"config file not found: {path}")
     if path.suffix == ".json":
-        data = json.loads(path.read_text())
+        data = read_json(path, "config file")
     elif path.suffix == ".toml":
         if tomllib is None:
-            raise ValueError("TOML config files need Python >= 3.11; use a .json file")
-        data = tomllib.loads(path.read_text())
+            raise InputError("TOML config files need Python >= 3.11; use a .json file")
+        try:
+            data = tomllib.loads(path.read_bytes().decode("utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"config file {path} is not valid TOML: {exc}") from None
+        except RecursionError:
+            raise InputError(f"config file {path} is nested too deeply") from None
     else:
-        raise ValueError(f"config file must end in .json or .toml, got {path.name!r}")
+        raise InputError(f"config file must end in .json or .toml, got {path.name!r}")
     if not isinstance(data, dict):
-        raise ValueError(f"config file {path} must hold a mapping, got {type(data).__name__}")
+        raise InputError(f"config file {path} must hold a mapping, got {type(data).__name__}")
     return data
 
 
@@ -220,7 +277,7 @@ def resolve_config(
 ) -> Config:
     """Defaults -> preset -> config file -> overrides; returns a validated Config."""
     if preset not in PRESETS:
-        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        raise InputError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
     data: dict[str, Any] = {**PRESETS[preset], "preset": preset}
     if config_file is not None:
         data.update(load_config_file(config_file))

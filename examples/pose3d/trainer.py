@@ -2,15 +2,20 @@
 
 A run folder holds ``config.json`` (the resolved config), ``log.csv`` / ``log.json`` (one
 row per epoch), ``best.pt`` (lowest *validation* MPJPE; the test split is never looked at
-during training), ``last.pt`` and ``summary.json``. ``resume`` restores model, optimiser,
-scheduler, the data-order generator, the global RNG states and the epoch counter, so an
-interrupted run finishes with exactly the numbers of an uninterrupted one.
+during training), ``last.pt``, ``summary.json`` and ``run.lock``. A new run claims its
+folder by creating ``run.lock`` exclusively (a folder holding any run file is refused) and
+holds an ``flock`` on it while it trains, so two runs never write one folder. Every file
+is written atomically (:mod:`examples.pose3d.fileio`). ``resume`` restores model,
+optimiser, scheduler, the data-order generator, the global RNG states and the epoch
+counter, so an interrupted run finishes with exactly the numbers of an uninterrupted
+one; it applies the options of :data:`~examples.pose3d.config.RESUME_KEYS` and refuses
+a change of any other.
 """
 
 from __future__ import annotations
 
 import csv
-import json
+import io
 import math
 import random
 import sys
@@ -26,13 +31,23 @@ from tqdm import tqdm
 
 from examples.pose3d.checkpoint import (
     CheckpointError,
-    check_config_match,
+    check_model_state,
     load_checkpoint,
     load_model_weights,
     save_checkpoint,
     set_rng_state,
 )
-from examples.pose3d.config import MODEL_KEYS, Config
+from examples.pose3d.config import RESUME_KEYS, Config
+from examples.pose3d.errors import InputError
+from examples.pose3d.fileio import (
+    atomic_write_json,
+    atomic_write_text,
+    check_run_free,
+    check_run_name,
+    claim_run_dir,
+    lock_run_dir,
+    remove_orphans,
+)
 from examples.pose3d.loss import pose_loss
 from examples.pose3d.metrics import evaluate_poses
 from examples.pose3d.model import PoseKAN, build_model, count_parameters
@@ -76,7 +91,7 @@ class FrameSet:
     def from_sequences(cls, sequences: list[Any]) -> FrameSet:
         """Flatten ``Sequence`` objects (``examples.pose3d.datasets``) into frames."""
         if not sequences:
-            raise ValueError("no sequences given: the split is empty")
+            raise InputError("no sequences given: the split is empty")
         inputs = np.concatenate([s.keypoints_2d for s in sequences]).astype(np.float32)
         has_3d = all(s.poses_3d is not None for s in sequences)
         targets = (
@@ -128,7 +143,7 @@ def predict(
     """
     inputs = np.asarray(inputs, dtype=np.float32)
     if inputs.ndim != 3 or inputs.shape[1:] != (model.num_joints, 2):
-        raise ValueError(
+        raise InputError(
             f"expected 2D keypoints of shape (N, {model.num_joints}, 2), got "
             f"{inputs.shape}; the model was trained with {model.num_joints} joints"
         )
@@ -162,15 +177,32 @@ def seed_everything(seed: int) -> None:
 
 def run_dir_for(config: Config) -> Path:
     name = config.run_name or f"{config.preset}-{config.variant}-seed{config.seed}"
-    return Path(config.out_dir) / name
+    return Path(config.out_dir) / check_run_name(name)
 
 
 def _write_log(run_dir: Path, history: list[dict[str, Any]]) -> None:
-    with open(run_dir / "log.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
-        writer.writeheader()
-        writer.writerows(history)
-    (run_dir / "log.json").write_text(json.dumps(history, indent=2))
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=LOG_FIELDS)
+    writer.writeheader()
+    writer.writerows(history)
+    atomic_write_text(run_dir / "log.csv", text.getvalue())
+    atomic_write_json(run_dir / "log.json", history)
+
+
+def resume_changes(saved: Config, given: Config) -> dict[str, tuple[Any, Any]]:
+    """``{key: (run's value, given value)}`` of the options that differ; raises InputError
+    if any of them may not change on resume (see :data:`~examples.pose3d.config.RESUME_KEYS`).
+    """
+    old, new = saved.to_dict(), given.to_dict()
+    changed = {k: (old[k], new[k]) for k in old if old[k] != new[k]}
+    refused = [f"{k} (run: {a!r}, given: {b!r})" for k, (a, b) in changed.items()
+               if k not in RESUME_KEYS]  # fmt: skip
+    if refused:
+        raise InputError(
+            "these options cannot change when resuming a run: " + "; ".join(refused)
+            + f". Options that may change on resume: {', '.join(RESUME_KEYS)}"
+        )
+    return changed
 
 
 def describe_parameter_counts(config: Config, edge_index: torch.Tensor) -> str:
@@ -199,35 +231,59 @@ def train(
     """Train PoseKAN; returns the summary (also written to ``summary.json``).
 
     Args:
-        config: the resolved configuration (ignored structurally when resuming: the run's
-            saved config is used, with this one's non-model options, e.g. ``epochs``).
+        config: the resolved configuration. When resuming it must equal the run's saved
+            config except for the options of
+            :data:`~examples.pose3d.config.RESUME_KEYS` (``epochs``, ``lr``,
+            ``batch_size``, ``max_train_minutes``, ...), which apply from the next epoch;
+            any other difference is an InputError naming it.
         resume: a run folder or a checkpoint file (``last.pt``) to continue.
+
+    Raises:
+        RunExistsError: a new run into a folder that holds a run, or a run folder
+            another process is training.
         data: optional ``{"train": FrameSet, "val": FrameSet}`` instead of loading the dataset.
         log: where progress lines go.
     """
     state = None
+    lock = None
+    changes: dict[str, tuple[Any, Any]] = {}
+    config.validate()
     if resume is not None:
         resume = Path(resume)
         ckpt_path = resume / "last.pt" if resume.is_dir() else resume
-        state = load_checkpoint(ckpt_path)
-        saved = Config.from_dict(state["config"])
-        given = config.to_dict()
-        check_config_match(saved.to_dict(), {k: given[k] for k in MODEL_KEYS}, str(ckpt_path))
-        # Keep everything of the saved run that shapes its numbers; allow more epochs/bars.
-        config = Config(**{**saved.to_dict(), "epochs": config.epochs, "progress": config.progress})
         run_dir = ckpt_path.parent
+        lock = lock_run_dir(run_dir)  # refused while another process trains this run
+        state = load_checkpoint(ckpt_path)
+        saved = _saved_config(state, ckpt_path)
+        changes = resume_changes(saved, config)
     else:
         run_dir = run_dir_for(config)
-        if (run_dir / "last.pt").exists():
-            raise FileExistsError(
-                f"run folder {run_dir} already holds a run; pass --resume "
-                f"{run_dir} to continue it or choose another --run-name"
-            )
-    config.validate()
-    configure_torch(config)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+        check_run_free(run_dir)  # cheap and early; the claim below is the atomic one
+    held = {"lock": lock}
+    try:
+        return _train(config, state, run_dir, held, changes, data, log)
+    finally:
+        if held["lock"] is not None:
+            held["lock"].release()
 
+
+def _saved_config(state: dict[str, Any], source: Path) -> Config:
+    try:
+        return Config.from_dict(state["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {source} holds an invalid config: {exc}") from None
+
+
+def _train(
+    config: Config,
+    state: dict[str, Any] | None,
+    run_dir: Path,
+    held: dict[str, Any],
+    changes: dict[str, tuple[Any, Any]],
+    data: dict[str, FrameSet] | None,
+    log: Callable[[str], None],
+) -> dict[str, Any]:
+    configure_torch(config)
     skeleton = get_skeleton(config.num_joints)
     if data is None:
         data = {
@@ -238,12 +294,18 @@ def train(
     val_set = _cap(data["val"], 1, config.max_val_frames)
     for name, frames in (("train", train_set), ("val", val_set)):
         if frames.targets is None:
-            raise ValueError(f"the {name} split has no 3D poses: it cannot be used for training")
+            raise InputError(f"the {name} split has no 3D poses: it cannot be used for training")
+        if len(frames) == 0:
+            raise InputError(f"the {name} split has no frames: nothing to train or validate on")
         if frames.inputs.shape[1] != config.num_joints:
-            raise ValueError(
+            raise InputError(
                 f"the {name} split has {frames.inputs.shape[1]} joints, the config "
                 f"expects num_joints={config.num_joints}"
             )
+    if held["lock"] is None:  # a new run: claim the folder now that its inputs are known good
+        held["lock"] = claim_run_dir(run_dir)
+    remove_orphans(run_dir)
+    atomic_write_json(run_dir / "config.json", config.to_dict())
 
     seed_everything(config.seed)
     edge_index = skeleton.edge_index()
@@ -266,7 +328,10 @@ def train(
         history = list(extra["history"])
         best_val, best_epoch = float(extra["best_val"]), int(extra["best_epoch"])
         start_epoch = int(state["epoch"])
+        _apply_resume_changes(changes, config, optimizer, scheduler)
         log(f"resumed {run_dir} after epoch {start_epoch}")
+        for key, (old, new) in changes.items():
+            log(f"  {key}: {old!r} -> {new!r}")
 
     x_all = torch.from_numpy(train_set.inputs)
     y_all = torch.from_numpy(train_set.targets) / MM_PER_M  # the loss works in metres
@@ -362,7 +427,7 @@ def train(
             break
 
     if not history:
-        raise ValueError(
+        raise InputError(
             f"nothing to train: the run already completed {start_epoch} epochs "
             f"and epochs={config.epochs}"
         )
@@ -385,33 +450,52 @@ def train(
         "train_time_s_total": sum(r["train_time_s"] for r in history),
         "mean_samples_per_s": float(np.mean([r["samples_per_s"] for r in history])),
     }
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_json(run_dir / "summary.json", summary)
     log(f"done: best val MPJPE {best_val:.2f} mm at epoch {best_epoch}; run folder {run_dir}")
     return summary
+
+
+def _apply_resume_changes(
+    changes: dict[str, tuple[Any, Any]], config: Config, optimizer: Any, scheduler: Any
+) -> None:
+    """Resume options that live in the optimiser and scheduler (the others are read from
+    ``config`` as the loop goes): ``lr`` is the learning rate from now on, decayed by
+    ``lr_decay`` every ``lr_decay_every`` epochs (counted from the run's start)."""
+    if "lr" in changes:
+        for group in optimizer.param_groups:
+            group["lr"] = config.lr
+        scheduler.base_lrs = [config.lr for _ in optimizer.param_groups]
+    if "lr_decay" in changes:
+        scheduler.gamma = config.lr_decay
+    if "lr_decay_every" in changes:
+        scheduler.step_size = config.lr_decay_every
 
 
 def resume_config(resume: str | Path, overrides: dict[str, Any] | None = None) -> Config:
     """The saved config of the run at ``resume`` with command-line ``overrides`` applied.
 
-    Structural overrides that differ from the run are kept, so that :func:`train` reports
-    them as a config mismatch instead of silently ignoring them.
+    Overrides that may not change on resume are kept, so that :func:`train` refuses
+    them by name instead of silently ignoring them.
     """
     resume = Path(resume)
     path = resume / "last.pt" if resume.is_dir() else resume
-    saved = load_checkpoint(path)["config"]
-    return Config.from_dict({**saved, **(overrides or {})})
+    saved = _saved_config(load_checkpoint(path), path)
+    return Config.from_dict({**saved.to_dict(), **(overrides or {})})
 
 
 def load_trained_model(path: str | Path) -> tuple[PoseKAN, Config, dict[str, Any]]:
-    """Build the model a checkpoint (file or run folder -> ``best.pt``) was trained as."""
+    """Build the model a checkpoint (file or run folder -> ``best.pt``) was trained as.
+
+    Before anything is built, the saved config is validated (types and bounds) and
+    compared with the shapes of the tensors the file stores
+    (:func:`~examples.pose3d.checkpoint.check_model_state`).
+    """
     path = Path(path)
     if path.is_dir():
         path = path / "best.pt"
     state = load_checkpoint(path)
-    try:
-        config = Config.from_dict(state["config"])
-    except (TypeError, ValueError) as exc:
-        raise CheckpointError(f"checkpoint {path} holds an invalid config: {exc}") from exc
+    config = _saved_config(state, path)
+    check_model_state(config, state["model"], str(path))
     model = build_model(config, get_skeleton(config.num_joints).edge_index())
     load_model_weights(model, state, str(path))
     model.eval()

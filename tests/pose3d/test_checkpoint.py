@@ -102,8 +102,9 @@ def test_pickled_code_is_refused(tmp_path):
         {"format_version": 1, "epoch": 1, "config": {}, "model": {}, "x": _Evil()},
         tmp_path / "evil.pt",
     )
-    with pytest.raises(CheckpointError, match="corrupted or truncated"):
+    with pytest.raises(CheckpointError, match=r"refused.*posix\.system.*nothing of it was run") as e:
         load_checkpoint(tmp_path / "evil.pt")
+    assert "weights_only" not in str(e.value) and "corrupted" not in str(e.value)
 
 
 def test_crash_during_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
@@ -113,7 +114,7 @@ def test_crash_during_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
     def crash(*args, **kwargs):
         raise OSError("simulated power cut")
 
-    monkeypatch.setattr(ckpt.os, "replace", crash)
+    monkeypatch.setattr(os, "replace", crash)
     with pytest.raises(OSError, match="power cut"):
         _save(tmp_path / "last.pt", epoch=2)
     assert path.read_bytes() == before

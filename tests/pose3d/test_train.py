@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from examples.pose3d.checkpoint import CheckpointError, load_checkpoint
+from examples.pose3d.checkpoint import load_checkpoint
 from examples.pose3d.config import Config
+from examples.pose3d.errors import InputError
 from examples.pose3d.loss import pose_loss
 from examples.pose3d.trainer import FrameSet, flip_poses, train
 
@@ -122,7 +123,7 @@ def test_resume_in_process_is_exact(tmp_path):
 
 def test_resume_with_another_model_config_is_refused(tmp_path):
     train(_config(tmp_path, epochs=1), data=DATA, log=lambda s: None)
-    with pytest.raises(CheckpointError, match="hidden"):
+    with pytest.raises(InputError, match=r"cannot change.*hidden \(run: 8, given: 16\)"):
         train(
             _config(tmp_path, epochs=2, hidden=16),
             data=DATA,
