@@ -41,9 +41,15 @@ def test_prepare_refuses_converter_flags_for_other_datasets() -> None:
     assert main(["prepare", "--dataset", "3dhp", "--check-converter"]) == 2
 
 
-def test_prepare_missing_h36m_files_raise(tmp_path: Path) -> None:
-    with pytest.raises(FileNotFoundError, match="VideoPose3D"):
-        main(["prepare", "--dataset", "h36m", "--root", str(tmp_path)])
+def test_prepare_missing_h36m_files_are_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    assert main(["prepare", "--dataset", "h36m", "--root", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: Human3.6M file") and "VideoPose3D" in err
+    assert err.count("\n") == 1
+    with pytest.raises(FileNotFoundError, match="VideoPose3D"):  # --debug: the exception
+        main(["--debug", "prepare", "--dataset", "h36m", "--root", str(tmp_path)])
 
 
 @pytest.mark.skipif(not (HAVE_BVH and HAVE_PYBULLET), reason="needs the mocap packages")

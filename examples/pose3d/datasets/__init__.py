@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from examples.pose3d.errors import InputError
+
 __all__ = ["Sequence", "load_sequences", "validate_sequence", "DATASETS", "SPLITS"]
 
 #: dataset name -> (module, function) implementing it.
@@ -72,23 +74,25 @@ def validate_sequence(seq: Sequence, num_joints: int | None = None) -> Sequence:
     """
     kp = seq.keypoints_2d
     if kp.ndim != 3 or kp.shape[-1] != 2:
-        raise ValueError(f"{seq.name}: keypoints_2d must be (T, J, 2); got {kp.shape}")
+        raise InputError(f"{seq.name}: keypoints_2d must be (T, J, 2); got {kp.shape}")
+    if kp.shape[0] == 0:
+        raise InputError(f"{seq.name}: has 0 frames (keypoints_2d {kp.shape})")
     if num_joints is not None and kp.shape[1] != num_joints:
-        raise ValueError(
+        raise InputError(
             f"{seq.name}: expected {num_joints} joints; got {kp.shape[1]} (keypoints_2d {kp.shape})"
         )
     _check_finite(kp, seq.name, "keypoints_2d")
     if seq.poses_3d is not None:
         p3 = seq.poses_3d
         if p3.shape != (*kp.shape[:2], 3):
-            raise ValueError(
+            raise InputError(
                 f"{seq.name}: poses_3d must be {(*kp.shape[:2], 3)} to match keypoints_2d; "
                 f"got {p3.shape}"
             )
         _check_finite(p3, seq.name, "poses_3d")
     w, h = seq.image_size
     if w <= 0 or h <= 0:
-        raise ValueError(f"{seq.name}: image_size must be positive (w, h); got {seq.image_size}")
+        raise InputError(f"{seq.name}: image_size must be positive (w, h); got {seq.image_size}")
     return seq
 
 
@@ -97,7 +101,7 @@ def _check_finite(x: np.ndarray, name: str, what: str) -> None:
     if bad.any():
         frame = int(np.flatnonzero(bad)[0])
         joints = np.flatnonzero(~np.isfinite(x[frame]).all(axis=-1)).tolist()
-        raise ValueError(
+        raise InputError(
             f"{name}: non-finite {what} at frame {frame} (joints {joints}); "
             f"{int(bad.sum())} bad frame(s) in total"
         )
@@ -126,11 +130,11 @@ def load_sequences(
         FileNotFoundError: Missing files (the message says how to obtain them).
     """
     if dataset not in DATASETS:
-        raise ValueError(f"unknown dataset {dataset!r}; expected one of {sorted(DATASETS)}")
+        raise InputError(f"unknown dataset {dataset!r}; expected one of {sorted(DATASETS)}")
     if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
+        raise InputError(f"unknown split {split!r}; expected one of {SPLITS}")
     if num_joints not in (16, 17):
-        raise ValueError(f"num_joints must be 16 or 17; got {num_joints!r}")
+        raise InputError(f"num_joints must be 16 or 17; got {num_joints!r}")
     module_name, func_name = DATASETS[dataset]
     module = importlib.import_module(f"{__name__}.{module_name}")
     sequences = getattr(module, func_name)(split=split, num_joints=num_joints, root=root, **options)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from examples.pose3d.errors import InputError
 from examples.pose3d.skeleton import reduce_to
 
 __all__ = ["COCO_NAMES", "COCO_TO_H36M_DIRECT", "coco_to_h36m"]
@@ -52,7 +53,7 @@ def coco_to_h36m(keypoints: np.ndarray, num_joints: int = 17) -> np.ndarray:
     """
     kp = np.asarray(keypoints, dtype=np.float64)
     if kp.ndim < 2 or kp.shape[-2] != 17:
-        raise ValueError(f"COCO keypoints must be (..., 17, C); got shape {kp.shape}")
+        raise InputError(f"COCO keypoints must be (..., 17, C); got shape {kp.shape}")
     out = np.empty(kp.shape[:-2] + (17, kp.shape[-1]))
     for h, c in COCO_TO_H36M_DIRECT.items():
         out[..., h, :] = kp[..., c, :]

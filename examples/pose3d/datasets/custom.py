@@ -29,6 +29,8 @@ import numpy as np
 
 from examples.pose3d.camera import normalize_screen_coordinates
 from examples.pose3d.datasets.coco import coco_to_h36m
+from examples.pose3d.datasets.safe_npz import read_plain_npz
+from examples.pose3d.errors import InputError
 from examples.pose3d.skeleton import reduce_to
 
 if TYPE_CHECKING:
@@ -70,13 +72,13 @@ def _to_h36m(x: np.ndarray, order: str, num_joints: int, where: str, what: str) 
     joints = x.shape[1]
     if order == "coco":
         if joints != 17:
-            raise ValueError(f"{where}: joint_order 'coco' needs 17 {what} joints; got {joints}")
+            raise InputError(f"{where}: joint_order 'coco' needs 17 {what} joints; got {joints}")
         return coco_to_h36m(x, num_joints)
     if joints == 17:
         return reduce_to(x, num_joints)
     if joints == 16 and num_joints == 16:
         return x
-    raise ValueError(
+    raise InputError(
         f"{where}: expected {num_joints} Human3.6M joints for {what} (or 17 to reduce); "
         f"got {joints}"
     )
@@ -92,38 +94,35 @@ def read_custom_file(path: str | Path, num_joints: int = 16) -> Sequence:
     from examples.pose3d.datasets import Sequence
 
     path = Path(path)
-    try:
-        data = np.load(path, allow_pickle=False)
-    except ValueError as exc:
-        raise ValueError(f"{path}: not a plain-array npz ({exc})") from None
-    with data:
-        keys = set(data.files)
-        for required in ("keypoints_2d", "image_size"):
-            if required not in keys:
-                raise ValueError(f"{path}: missing required key {required!r}; has {sorted(keys)}")
-        unknown = keys - _KEYS
-        if unknown:
-            raise ValueError(f"{path}: unknown keys {sorted(unknown)}; allowed {sorted(_KEYS)}")
-        try:
-            arrays = {k: data[k] for k in keys}
-        except ValueError as exc:  # object arrays need pickle: refused
-            raise ValueError(f"{path}: arrays must be plain (no pickled objects): {exc}") from None
+    arrays = read_plain_npz(path, "custom-format file")  # object arrays (pickles) refused
+    keys = set(arrays)
+    for required in ("keypoints_2d", "image_size"):
+        if required not in keys:
+            raise InputError(f"{path}: missing required key {required!r}; has {sorted(keys)}")
+    unknown = keys - _KEYS
+    if unknown:
+        raise InputError(f"{path}: unknown keys {sorted(unknown)}; allowed {sorted(_KEYS)}")
+    for key in ("keypoints_2d", "image_size", "poses_3d", "fps"):
+        if key in arrays and arrays[key].dtype.kind not in "iuf":
+            raise InputError(f"{path}: {key} must be numbers; got dtype {arrays[key].dtype}")
     kp = np.asarray(arrays["keypoints_2d"], dtype=np.float64)
     if kp.ndim != 3 or kp.shape[-1] != 2:
-        raise ValueError(f"{path}: keypoints_2d must be (T, J, 2) pixels; got {kp.shape}")
+        raise InputError(f"{path}: keypoints_2d must be (T, J, 2) pixels; got {kp.shape}")
+    if kp.shape[0] == 0:
+        raise InputError(f"{path}: keypoints_2d has 0 frames; expected (T >= 1, J, 2)")
     size = np.asarray(arrays["image_size"]).reshape(-1)
     if size.shape != (2,) or (size <= 0).any():
-        raise ValueError(f"{path}: image_size must be (w, h) > 0; got {arrays['image_size']}")
+        raise InputError(f"{path}: image_size must be (w, h) > 0; got {arrays['image_size']}")
     w, h = int(size[0]), int(size[1])
     order = str(arrays.get("joint_order", "h36m"))
     if order not in ("h36m", "coco"):
-        raise ValueError(f"{path}: joint_order must be 'h36m' or 'coco'; got {order!r}")
+        raise InputError(f"{path}: joint_order must be 'h36m' or 'coco'; got {order!r}")
     kp = _to_h36m(kp, order, num_joints, str(path), "keypoints_2d")
     poses = None
     if "poses_3d" in arrays:
         p3 = np.asarray(arrays["poses_3d"], dtype=np.float64)
         if p3.ndim != 3 or p3.shape[-1] != 3 or p3.shape[0] != kp.shape[0]:
-            raise ValueError(f"{path}: poses_3d must be (T={kp.shape[0]}, J, 3) mm; got {p3.shape}")
+            raise InputError(f"{path}: poses_3d must be (T={kp.shape[0]}, J, 3) mm; got {p3.shape}")
         p3 = _to_h36m(p3, order, num_joints, str(path), "poses_3d")
         poses = (p3 - p3[:, :1]).astype(np.float32)
     name = path.stem
@@ -152,7 +151,7 @@ def load_custom(split: str, num_joints: int = 16, root: str | None = None) -> li
         FileNotFoundError: ``root`` missing or holding no ``.npz``.
     """
     if split != "test":
-        raise ValueError(f"the custom dataset has only the 'test' split; got {split!r}")
+        raise InputError(f"the custom dataset has only the 'test' split; got {split!r}")
     if root is None:
         raise FileNotFoundError(
             "the custom dataset needs root= (or --data-root): an .npz file or a directory of "

@@ -23,6 +23,8 @@ from examples.pose3d.camera import (
     project_to_2d,
     world_to_camera,
 )
+from examples.pose3d.datasets.safe_npz import read_plain_npz
+from examples.pose3d.errors import InputError
 from examples.pose3d.skeleton import reduce_to
 
 __all__ = [
@@ -123,7 +125,8 @@ def load_clips(path: str | Path | None = None) -> dict[str, dict[str, object]]:
             "`python -m examples.pose3d.tools.convert_mocap` (needs the Debian package "
             "assimp-testmodels and the pybullet 3.2.7 wheel, see docs/pose3d_data.md)"
         )
-    with np.load(path, allow_pickle=False) as data:
+    data = read_plain_npz(path, "embedded mocap file")
+    try:
         names = [str(n) for n in data["clip_names"]]
         sources = [str(s) for s in data["clip_sources"]]
         actions = [str(a) for a in data["clip_actions"]]
@@ -131,6 +134,8 @@ def load_clips(path: str | Path | None = None) -> dict[str, dict[str, object]]:
             n: {"poses": data[f"poses/{n}"], "source": s, "action": a}
             for n, s, a in zip(names, sources, actions, strict=True)
         }
+    except (KeyError, ValueError) as exc:
+        raise InputError(f"embedded mocap file {path} is incomplete: {exc}") from None
 
 
 def camera_pose(poses_world: np.ndarray, cam: VirtualCamera) -> tuple[np.ndarray, np.ndarray]:
@@ -176,7 +181,7 @@ def detector_noise(
         ``(T, 17, 2)`` float64 offsets.
     """
     if num_joints != 17:
-        raise ValueError(f"detector_noise works on the 17-joint layout; got {num_joints}")
+        raise InputError(f"detector_noise works on the 17-joint layout; got {num_joints}")
     innov = rng.standard_normal((num_frames, num_joints, 2))
     noise = np.empty_like(innov)
     noise[0] = innov[0]
@@ -216,19 +221,19 @@ def load_embedded(
     from examples.pose3d.datasets import Sequence
 
     if split not in SPLIT:
-        raise ValueError(f"unknown split {split!r}; expected one of {tuple(SPLIT)}")
+        raise InputError(f"unknown split {split!r}; expected one of {tuple(SPLIT)}")
     if noise not in ("none", "detector"):
-        raise ValueError(f"noise must be 'none' or 'detector'; got {noise!r}")
+        raise InputError(f"noise must be 'none' or 'detector'; got {noise!r}")
     if noise_scale < 0:
-        raise ValueError(f"noise_scale must be >= 0; got {noise_scale}")
+        raise InputError(f"noise_scale must be >= 0; got {noise_scale}")
     cam_ids = list(range(len(CAMERAS))) if cameras is None else [int(c) for c in cameras]
     for c in cam_ids:
         if not 0 <= c < len(CAMERAS):
-            raise ValueError(f"camera index must be in [0, {len(CAMERAS)}); got {c}")
+            raise InputError(f"camera index must be in [0, {len(CAMERAS)}); got {c}")
     clips = load_clips(root)
     missing = [n for n in SPLIT[split] if n not in clips]
     if missing:
-        raise ValueError(f"embedded file lacks takes {missing}; rebuild it with convert_mocap")
+        raise InputError(f"embedded file lacks takes {missing}; rebuild it with convert_mocap")
     order = list(clips)
     sequences = []
     for name in SPLIT[split]:
@@ -239,7 +244,7 @@ def load_embedded(
             quat, eye = camera_pose(world, cam)
             cam_xyz = world_to_camera(world, quat, eye)
             if (cam_xyz[..., 2] < 500.0).any():
-                raise ValueError(f"{name}/cam{c}: a joint comes within 0.5 m of the camera")
+                raise InputError(f"{name}/cam{c}: a joint comes within 0.5 m of the camera")
             pixels = project_to_2d(cam_xyz, cam.intrinsics.astype(np.float64))
             if noise == "detector" and noise_scale > 0:
                 rng = np.random.default_rng([noise_seed, order.index(name), c])

@@ -22,7 +22,6 @@ projection matrix (intrinsics, rotation, translation). See ``docs/pose3d_data.md
 
 from __future__ import annotations
 
-import json
 import os
 import warnings
 from pathlib import Path
@@ -31,6 +30,8 @@ import numpy as np
 
 from examples.pose3d.camera import normalize_screen_coordinates, project_to_2d, qinverse
 from examples.pose3d.datasets.safe_npz import load_npz
+from examples.pose3d.errors import InputError
+from examples.pose3d.fileio import read_json
 from examples.pose3d.skeleton import get_skeleton, reduce_to
 
 __all__ = [
@@ -122,7 +123,7 @@ def estimate_camera(
     x3 = np.asarray(points_3d, dtype=np.float64)
     x2 = np.asarray(points_2d, dtype=np.float64)
     if x3.shape[0] < 6 or x3.shape[0] != x2.shape[0]:
-        raise ValueError(f"need >= 6 matching points; got {x3.shape} and {x2.shape}")
+        raise InputError(f"need >= 6 matching points; got {x3.shape} and {x2.shape}")
     # Hartley normalisation keeps the linear system well conditioned.
     m3, m2 = x3.mean(0), x2.mean(0)
     s3 = np.sqrt(3) / np.linalg.norm(x3 - m3, axis=1).mean()
@@ -152,7 +153,7 @@ def estimate_camera(
     t = np.linalg.solve(k, p[:, 3])
     k = k / k[2, 2]
     if np.median((x3 @ rot.T + t)[:, 2]) < 0:
-        raise ValueError("camera fit put the subject behind the camera: 2D and 3D do not match")
+        raise InputError("camera fit put the subject behind the camera: 2D and 3D do not match")
     intr = np.r_[k[0, 0], k[1, 1], k[0, 2], k[1, 2], np.zeros(5)]
     if distortion:
         rot, t, intr = _refine(x3, x2, rot, t, intr)
@@ -207,15 +208,17 @@ def _read_camera_file(path: Path) -> dict[str, list[dict[str, object]]]:
     """JSON ``{subject: [4 x {"orientation": [w,x,y,z], "translation": [x,y,z] mm, ...}]}``."""
     if not path.is_file():
         raise FileNotFoundError(f"camera file {path} not found")
-    data = json.loads(path.read_text())
+    data = read_json(path, "camera file")
+    if not isinstance(data, dict):
+        raise InputError(f"camera file {path} must hold a mapping, got {type(data).__name__}")
     cams: dict[str, list[dict[str, object]]] = {}
     for subject, entries in data.items():
         if not isinstance(entries, list) or len(entries) != 4:
-            raise ValueError(f"{path}: {subject} must list 4 cameras; got {entries!r:.80}")
+            raise InputError(f"{path}: {subject} must list 4 cameras; got {entries!r:.80}")
         cams[subject] = []
         for i, entry in enumerate(entries):
             if "orientation" not in entry or "translation" not in entry:
-                raise ValueError(f"{path}: {subject} camera {i} needs orientation and translation")
+                raise InputError(f"{path}: {subject} camera {i} needs orientation and translation")
             orient = np.asarray(entry["orientation"], dtype=np.float64)
             centre = np.asarray(entry["translation"], dtype=np.float64)
             rot = _quat_to_matrix(qinverse(orient))  # world -> camera
@@ -230,24 +233,24 @@ def _read_camera_file(path: Path) -> dict[str, list[dict[str, object]]]:
 
 def _check_layout(positions_2d: object, metadata: object, path: Path) -> int:
     if not isinstance(positions_2d, dict) or not positions_2d:
-        raise ValueError(f"{path}: positions_2d must be a non-empty dict of subjects")
+        raise InputError(f"{path}: positions_2d must be a non-empty dict of subjects")
     first = next(iter(next(iter(positions_2d.values())).values()))
     if not isinstance(first, (list, tuple)) or len(first) != 4:
-        raise ValueError(f"{path}: each take must hold 4 camera arrays (T, J, 2)")
+        raise InputError(f"{path}: each take must hold 4 camera arrays (T, J, 2)")
     num = int(first[0].shape[1])
     if num not in (16, 17):
-        raise ValueError(f"{path}: expected 16 or 17 joints in the 2D keypoints; got {num}")
+        raise InputError(f"{path}: expected 16 or 17 joints in the 2D keypoints; got {num}")
     if isinstance(metadata, dict):
         meta_num = int(metadata.get("num_joints", num))
         if meta_num != num:
-            raise ValueError(f"{path}: metadata says {meta_num} joints, arrays have {num}")
+            raise InputError(f"{path}: metadata says {meta_num} joints, arrays have {num}")
         sym = metadata.get("keypoints_symmetry")
         skel = get_skeleton(num)
         if sym is not None and [list(map(int, s)) for s in sym] != [
             skel.joints_left,
             skel.joints_right,
         ]:
-            raise ValueError(
+            raise InputError(
                 f"{path}: keypoints_symmetry {sym} is not the Human3.6M {num}-joint layout "
                 f"(left {skel.joints_left}, right {skel.joints_right})"
             )
@@ -257,7 +260,7 @@ def _check_layout(positions_2d: object, metadata: object, path: Path) -> int:
 def _poses_17_mm(array: object, where: str) -> np.ndarray:
     arr = np.asarray(array, dtype=np.float64)
     if arr.ndim != 3 or arr.shape[-1] != 3 or arr.shape[1] not in (32, 17):
-        raise ValueError(f"{where}: expected 3D poses (T, 32 or 17, 3); got {arr.shape}")
+        raise InputError(f"{where}: expected 3D poses (T, 32 or 17, 3); got {arr.shape}")
     if arr.shape[1] == 32:
         arr = arr[:, H36M_32_TO_17]
     return arr * 1000.0  # metres -> millimetres
@@ -269,7 +272,7 @@ def _select(names: list[str] | tuple[str, ...] | None, valid: tuple[str, ...], w
     names = (names,) if isinstance(names, str) else tuple(names)
     unknown = [n for n in names if n not in valid]
     if unknown:
-        raise ValueError(f"unknown {what} {unknown}; expected some of {list(valid)}")
+        raise InputError(f"unknown {what} {unknown}; expected some of {list(valid)}")
     return names
 
 
@@ -291,7 +294,7 @@ def _load(
     root_dir = Path(root or os.environ.get("POSE3D_H36M_ROOT", DEFAULT_ROOT))
     path_3d, path_2d = _file(root_dir, FILE_3D), _file(root_dir, FILE_2D[kind])
     if not 0.0 <= val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be in [0, 1); got {val_fraction}")
+        raise InputError(f"val_fraction must be in [0, 1); got {val_fraction}")
     held = _select(val_subjects, TRAIN_SUBJECTS, "validation subject") if val_subjects else ()
     if split == "test":
         pool = TEST_SUBJECTS
@@ -305,18 +308,18 @@ def _load(
 
     positions_3d = load_npz(path_3d, ["positions_3d"])["positions_3d"]
     if not isinstance(positions_3d, dict):
-        raise ValueError(f"{path_3d}: positions_3d must be a dict {{subject: {{take: array}}}}")
+        raise InputError(f"{path_3d}: positions_3d must be a dict {{subject: {{take: array}}}}")
     data_2d = load_npz(path_2d, ["positions_2d", "metadata"])
     positions_2d, metadata = data_2d["positions_2d"], data_2d["metadata"]
     file_joints = _check_layout(positions_2d, metadata, path_2d)
     if num_joints == 17 and file_joints == 16:
-        raise ValueError(
+        raise InputError(
             f"{path_2d} has 16 joints (the variant without Neck/Nose); use num_joints=16"
         )
     camera_table = _read_camera_file(Path(camera_file)) if camera_file else None
     cam_ids = [0, 1, 2, 3] if cameras is None else [int(c) for c in cameras]
     if any(not 0 <= c < 4 for c in cam_ids):
-        raise ValueError(f"Human3.6M camera indices must be in 0..3; got {list(cameras)}")
+        raise InputError(f"Human3.6M camera indices must be in 0..3; got {list(cameras)}")
     # Cameras are fitted on exact projections: the ground-truth 2D file when it is there
     # (also for CPN inputs), else the detections themselves without lens distortion.
     fit_path = root_dir / FILE_2D["gt"]
@@ -340,7 +343,7 @@ def _load(
             warnings.warn(f"{path_3d.name} has no {subject}; skipped", stacklevel=3)
             continue
         if subject not in positions_3d or subject not in positions_2d:
-            raise ValueError(
+            raise InputError(
                 f"subject {subject} missing from {path_3d.name} or {path_2d.name}; "
                 f"they hold {sorted(positions_3d)} and {sorted(positions_2d)}"
             )
@@ -351,19 +354,19 @@ def _load(
         )
         unknown = sorted({action_of(t) for t in positions_3d[subject]} - set(ACTIONS))
         if unknown:
-            raise ValueError(f"{path_3d}: {subject} has unknown actions {unknown}")
+            raise InputError(f"{path_3d}: {subject} has unknown actions {unknown}")
         world: dict[str, np.ndarray] = {}
         views: dict[str, list[np.ndarray]] = {}
         for take in takes:
             world[take] = _poses_17_mm(positions_3d[subject][take], f"{subject}/{take}")
             _check_finite(world[take], f"{subject}/{take}", "3D poses")
             if take not in positions_2d[subject]:
-                raise ValueError(f"{path_2d.name} lacks {subject}/{take}")
+                raise InputError(f"{path_2d.name} lacks {subject}/{take}")
             views[take] = []
             for c, kp in enumerate(positions_2d[subject][take]):
                 kp = np.asarray(kp, dtype=np.float64)
                 if kp.shape[0] < world[take].shape[0]:
-                    raise ValueError(
+                    raise InputError(
                         f"{subject}/{take}/cam{c}: 2D has {kp.shape[0]} frames, 3D has "
                         f"{world[take].shape[0]}; the files do not match"
                     )
@@ -375,7 +378,7 @@ def _load(
         if fit_views is not None:
             missing = [t for t in takes if t not in fit_views.get(subject, {})]
             if missing:
-                raise ValueError(f"{fit_path.name} lacks {subject} takes {missing}")
+                raise InputError(f"{fit_path.name} lacks {subject} takes {missing}")
             fit_source = {
                 t: [_fit_view(v, world[t], fit_joints, num_joints) for v in fit_views[subject][t]]
                 for t in takes
@@ -420,7 +423,7 @@ def _load(
                     )
                 )
     if not sequences:
-        raise ValueError(f"no Human3.6M sequences for split {split!r} with these filters")
+        raise InputError(f"no Human3.6M sequences for split {split!r} with these filters")
     return sequences
 
 
@@ -431,7 +434,7 @@ def _fit_view(kp: object, world: np.ndarray, file_joints: int, num_joints: int) 
 
 def _table_camera(table: dict, subject: str, c: int) -> dict[str, object]:
     if subject not in table:
-        raise ValueError(f"camera file has no entry for {subject}; it has {sorted(table)}")
+        raise InputError(f"camera file has no entry for {subject}; it has {sorted(table)}")
     cam = dict(table[subject][c])
     cam.setdefault("intrinsics", np.full(4, np.nan))
     return cam
@@ -455,7 +458,7 @@ def _fit_camera(
     x3 = np.concatenate([reduce_to(world[t], num_joints) for t in world])
     x2 = np.concatenate([views[t][c] for t in world])
     if x3.shape[0] == 0:
-        raise ValueError(f"{subject}: no frames to estimate camera {c} from")
+        raise InputError(f"{subject}: no frames to estimate camera {c} from")
     idx = np.linspace(0, x3.shape[0] - 1, min(200, x3.shape[0])).round().astype(int)
     return estimate_camera(x3[idx].reshape(-1, 3), x2[idx].reshape(-1, 2), distortion=distortion)
 

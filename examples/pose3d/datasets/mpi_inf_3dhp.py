@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from examples.pose3d.camera import normalize_screen_coordinates
+from examples.pose3d.datasets.safe_npz import read_plain_npz
+from examples.pose3d.errors import InputError
 
 __all__ = ["load_3dhp", "FILE", "DEFAULT_ROOT"]
 
@@ -46,9 +48,9 @@ def load_3dhp(
     from examples.pose3d.datasets import Sequence
 
     if split != "test":
-        raise ValueError(f"MPI-INF-3DHP has only the 'test' split here; got {split!r}")
+        raise InputError(f"MPI-INF-3DHP has only the 'test' split here; got {split!r}")
     if num_joints != 16:
-        raise ValueError(f"test_3dhp.npz has 16 joints; got num_joints={num_joints}")
+        raise InputError(f"test_3dhp.npz has 16 joints; got num_joints={num_joints}")
     path = Path(root or os.environ.get("POSE3D_3DHP_ROOT", DEFAULT_ROOT))
     if path.is_dir() or not path.suffix:
         path = path / FILE
@@ -59,27 +61,25 @@ def load_3dhp(
             "the PoseAug layout (test_3dhp.npz with pose3d (N,16,3) mm and pose2d (N,16,2) "
             "normalised), as described in PoseAug's DATA.md; see docs/pose3d_data.md."
         )
+    data = read_plain_npz(path, "MPI-INF-3DHP file")  # pickled objects are refused
+    missing = [k for k in ("pose3d", "pose2d") if k not in data]
+    if missing:
+        raise InputError(f"{path}: missing {missing}; has {sorted(data)}")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in ("pose3d", "pose2d") if k not in data.files]
-            if missing:
-                raise ValueError(f"{path}: missing {missing}; has {sorted(data.files)}")
-            pose3d = np.asarray(data["pose3d"], dtype=np.float64)
-            pose2d = np.asarray(data["pose2d"], dtype=np.float64)
-            seq_key = next((k for k in _SEQ_KEYS if k in data.files), None)
-            labels = np.asarray(data[seq_key]).astype(str) if seq_key else None
-    except ValueError as exc:
-        if "allow_pickle" in str(exc):
-            raise ValueError(f"{path}: holds pickled objects; expected plain arrays") from None
-        raise
+        pose3d = np.asarray(data["pose3d"], dtype=np.float64)
+        pose2d = np.asarray(data["pose2d"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: pose3d and pose2d must be numbers") from None
+    seq_key = next((k for k in _SEQ_KEYS if k in data), None)
+    labels = np.asarray(data[seq_key]).astype(str) if seq_key else None
     if pose3d.ndim != 3 or pose3d.shape[1:] != (16, 3):
-        raise ValueError(f"{path}: pose3d must be (N, 16, 3); got {pose3d.shape}")
+        raise InputError(f"{path}: pose3d must be (N, 16, 3); got {pose3d.shape}")
     if pose2d.shape != pose3d.shape[:2] + (2,):
-        raise ValueError(f"{path}: pose2d must be {pose3d.shape[:2] + (2,)}; got {pose2d.shape}")
+        raise InputError(f"{path}: pose2d must be {pose3d.shape[:2] + (2,)}; got {pose2d.shape}")
     if image_size is not None:
         pose2d = normalize_screen_coordinates(pose2d, *image_size)
     elif np.nanmax(np.abs(pose2d)) > 4.0:
-        raise ValueError(
+        raise InputError(
             f"{path}: pose2d looks like pixels (max |x| = {np.nanmax(np.abs(pose2d)):.0f}); "
             "pass image_size=(w, h) to normalise it"
         )

@@ -14,16 +14,60 @@ from __future__ import annotations
 import io
 import pickle
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 from numpy.lib import format as npy_format
 
-__all__ = ["UnsafePickleError", "RestrictedUnpickler", "load_npz", "safe_loads"]
+from examples.pose3d.errors import InputError
+
+__all__ = ["UnsafePickleError", "RestrictedUnpickler", "load_npz", "read_plain_npz", "safe_loads"]
+
+#: Deepest nesting of containers accepted in a pickled member (real files: about 4).
+MAX_DEPTH = 64
+#: What a damaged archive raises while it is opened or a member is read.
+_ARCHIVE_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError)
 
 
-class UnsafePickleError(ValueError):
+class UnsafePickleError(InputError):
     """A pickle referenced a global or produced an object outside the allowed types."""
+
+
+def read_plain_npz(path: str | Path, what: str = "npz file") -> dict[str, np.ndarray]:
+    """Every member of a plain-array ``.npz`` (``allow_pickle=False``), as arrays.
+
+    Raises:
+        FileNotFoundError: No such file.
+        InputError: Not an npz archive (empty, truncated, corrupted) or a member holds
+            pickled objects; the message names the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    if path.stat().st_size == 0:
+        raise InputError(f"{what} {path} is empty (0 bytes)")
+    try:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise InputError(f"{what} {path} is a single .npy array, expected an .npz archive")
+        with data:
+            return {k: data[k] for k in data.files}
+    except InputError:
+        raise
+    except ValueError as exc:
+        if "pickle" in str(exc):
+            raise InputError(
+                f"{what} {path} holds pickled objects; expected plain arrays only"
+            ) from None
+        raise InputError(f"{what} {path} cannot be read as an .npz archive: {exc}") from None
+    except FileNotFoundError:
+        raise
+    except _ARCHIVE_ERRORS as exc:
+        raise InputError(
+            f"{what} {path} is not a readable .npz archive (truncated or corrupted: "
+            f"{type(exc).__name__}: {exc})"
+        ) from None
 
 
 # (module, name) pairs a pickled numpy array, dtype or scalar refers to; both the
@@ -60,23 +104,25 @@ class RestrictedUnpickler(pickle.Unpickler):
         raise UnsafePickleError("refusing a pickle with persistent ids")
 
 
-def _check_tree(obj: object, where: str) -> None:
+def _check_tree(obj: object, where: str, depth: int = 0) -> None:
+    if depth > MAX_DEPTH:
+        raise UnsafePickleError(f"{where[:80]}...: nested more than {MAX_DEPTH} levels deep")
     if isinstance(obj, _PLAIN) or isinstance(obj, np.generic) and obj.dtype != object:
         return
     if isinstance(obj, np.ndarray):
         if obj.dtype.hasobject:
             for i, item in enumerate(obj.ravel()):
-                _check_tree(item, f"{where}[{i}]")
+                _check_tree(item, f"{where}[{i}]", depth + 1)
         return
     if isinstance(obj, dict):
         for key, value in obj.items():
             if not isinstance(key, (str, int)):
                 raise UnsafePickleError(f"{where}: dict key of type {type(key).__name__}")
-            _check_tree(value, f"{where}[{key!r}]")
+            _check_tree(value, f"{where}[{key!r}]", depth + 1)
         return
     if isinstance(obj, (list, tuple)):
         for i, item in enumerate(obj):
-            _check_tree(item, f"{where}[{i}]")
+            _check_tree(item, f"{where}[{i}]", depth + 1)
         return
     raise UnsafePickleError(f"{where}: object of disallowed type {type(obj).__name__}")
 
@@ -123,18 +169,33 @@ def load_npz(path: str | Path, keys: list[str] | None = None) -> dict[str, objec
     try:
         archive = zipfile.ZipFile(path)
     except zipfile.BadZipFile:
-        raise ValueError(f"{path}: not an .npz archive") from None
+        raise InputError(f"{path}: not an .npz archive (empty, truncated or corrupted)") from None
     out: dict[str, object] = {}
     with archive:
         members = {n[:-4]: n for n in archive.namelist() if n.endswith(".npy")}
         wanted = list(members) if keys is None else keys
         for key in wanted:
             if key not in members:
-                raise KeyError(f"{path}: no array {key!r}; the file has {sorted(members)}")
-            with archive.open(members[key]) as f:
-                raw = f.read()
-            out[key] = _read_member(raw, f"{path.name}:{key}")
+                raise MissingArrayError(f"{path}: no array {key!r}; the file has {sorted(members)}")
+            try:
+                with archive.open(members[key]) as f:
+                    raw = f.read()
+                out[key] = _read_member(raw, f"{path.name}:{key}")
+            except UnsafePickleError:
+                raise
+            except _ARCHIVE_ERRORS as exc:
+                raise InputError(
+                    f"{path}: member {key!r} cannot be read (truncated or corrupted: "
+                    f"{type(exc).__name__}: {exc})"
+                ) from None
     return out
+
+
+class MissingArrayError(InputError, KeyError):
+    """An npz lacks a member the reader needs."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
 
 
 def _read_member(raw: bytes, where: str) -> object:
