@@ -1,11 +1,13 @@
 """KANLinear: the formula, gradients, initialisation, grids, regulariser, curves, errors."""
 
+import copy
 import math
 import warnings
 
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from scipy.interpolate import BSpline
 
 from graphkan import _kernels
@@ -23,15 +25,16 @@ def backend(request, monkeypatch):
     return request.param
 
 
-def reference_forward(layer: KANLinear, x: torch.Tensor) -> np.ndarray:
-    """phi(x) summed over inputs, computed independently with numpy and scipy."""
+def reference_forward(layer: KANLinear, x: torch.Tensor, base=None) -> np.ndarray:
+    """phi(x) summed over inputs, computed independently with numpy and scipy (``base``:
+    the base activation as a numpy function, SiLU by default)."""
     grid = layer.grid.double().numpy()
     coef = layer.scaled_spline_weight().detach().double().numpy()
     base_w = layer.base_weight.detach().double().numpy()
     xs = x.detach().double().numpy()
     out = np.zeros((xs.shape[0], layer.out_features))
-    silu = xs / (1 + np.exp(-xs))
-    out += silu @ base_w.T
+    activated = xs / (1 + np.exp(-xs)) if base is None else base(xs)
+    out += activated @ base_w.T
     k = layer.spline_order
     for p in range(layer.in_features):
         t = grid[p]
@@ -70,17 +73,54 @@ def test_leading_dimensions_and_dtypes():
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
-def test_half_precision_runs_and_stays_close(dtype):
-    """The kernels are float32/float64 code; half precision takes the torch path."""
+def test_half_precision_matches_float32_on_the_same_values(dtype):
+    """The kernels are float32/float64 code; half precision takes the torch path. It is
+    compared with float32 on the same (rounded) parameters and inputs, forward and
+    backward, within a tolerance in units of the dtype's epsilon that is far below the
+    splines' share of the output (so a layer that lost its splines fails)."""
     torch.manual_seed(0)
     layer = KANLinear(12, 5)
-    x = torch.rand(16, 12) * 1.8 - 0.9
-    expected = layer(x)
-    half = layer.to(dtype)
-    y = half(x.to(dtype).requires_grad_())
-    y.float().sum().backward()
-    assert y.dtype == dtype
-    torch.testing.assert_close(y.float(), expected, atol=0.05, rtol=0.05)
+    with torch.no_grad():
+        layer.spline_weight.normal_()
+    half = copy.deepcopy(layer).to(dtype)
+    exact = copy.deepcopy(half).float()
+    x = (torch.rand(64, 12) * 1.8 - 0.9).to(dtype)
+    x_half, x_exact = x.clone().requires_grad_(), x.float().requires_grad_()
+    y_half, y_exact = half(x_half), exact(x_exact)
+    assert y_half.dtype == dtype
+    grad = torch.randn_like(y_exact)
+    y_half.backward(grad.to(dtype))
+    y_exact.backward(grad)
+    tolerance = 20 * torch.finfo(dtype).eps  # measured: at most 13 eps (bfloat16, float16)
+
+    def close(got, want):
+        assert got.dtype == dtype
+        assert (got.float() - want).abs().max() <= tolerance * want.abs().max()
+
+    close(y_half, y_exact)
+    close(x_half.grad, x_exact.grad)
+    for p_half, p_exact in zip(half.parameters(), exact.parameters(), strict=True):
+        close(p_half.grad, p_exact.grad)
+    with torch.no_grad():
+        base_only = F.linear(F.silu(x_exact), exact.base_weight, exact.bias)
+    spline_share = (y_exact - base_only).abs().max() / y_exact.abs().max()
+    assert spline_share > 4 * tolerance
+
+
+def test_non_silu_base_activation_matches_the_reference():
+    """Another base activation takes a separate linear branch plus the spline-only
+    product: value and gradients checked against numpy/scipy and finite differences."""
+    torch.manual_seed(4)
+    layer = KANLinear(4, 3, base_activation=torch.nn.Tanh).double()
+    with torch.no_grad():
+        layer.spline_weight.normal_()
+    x = torch.rand(30, 4, dtype=torch.float64) * 2.4 - 1.2
+    np.testing.assert_allclose(
+        layer(x).detach().numpy(), reference_forward(layer, x, base=np.tanh), rtol=1e-12, atol=1e-12
+    )
+    x = x[:8].clone().requires_grad_()
+    params = tuple(layer.parameters())
+    assert torch.autograd.gradcheck(lambda x, *p: layer(x), (x, *params))
 
 
 @pytest.mark.parametrize("order", [1, 2, 3, 4])
