@@ -191,8 +191,12 @@ def filter_response(
 
 
 def _save(fig: Any, path: str | Path) -> Path:
+    # Atomically (temporary file + rename): a reader never sees a half-written picture.
+    from examples.pose3d.fileio import atomic_write
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        atomic_write(path, lambda fh: fig.savefig(fh, dpi=110, format=path.suffix[1:] or "png"))
+    finally:
+        plt.close(fig)
     return path

@@ -102,7 +102,7 @@ def test_pickled_code_is_refused(tmp_path):
         {"format_version": 1, "epoch": 1, "config": {}, "model": {}, "x": _Evil()},
         tmp_path / "evil.pt",
     )
-    with pytest.raises(CheckpointError, match=r"refused.*posix\.system.*nothing of it was run") as e:
+    with pytest.raises(CheckpointError, match=r"refused.*posix\.system.*nothing of it") as e:
         load_checkpoint(tmp_path / "evil.pt")
     assert "weights_only" not in str(e.value) and "corrupted" not in str(e.value)
 

@@ -184,13 +184,27 @@ def test_infer_coco_and_h36m_inputs(run_dir, tmp_path, capsys):
     )
 
 
-def test_infer_wrong_joint_count_is_a_clear_error(run_dir, tmp_path):
+def test_infer_wrong_joint_count_is_a_clear_error(run_dir, tmp_path, capsys):
     np.savez(tmp_path / "k.npz", keypoints=np.zeros((2, 15, 2)), image_size=np.array([10, 10]))
+    out = ["--out", str(tmp_path / "o")]
     with pytest.raises(ValueError, match="15-joint"):
-        main(["infer", "--checkpoint", str(run_dir), "--input", str(tmp_path / "k.npz")])
+        main(
+            [
+                "--debug",
+                "infer",
+                "--checkpoint",
+                str(run_dir),
+                "--input",
+                str(tmp_path / "k.npz"),
+                *out,
+            ]
+        )
     np.savez(tmp_path / "n.npz", keypoints=np.zeros((2, 16, 2)))
-    with pytest.raises(ValueError, match="image size"):
-        main(["infer", "--checkpoint", str(run_dir), "--input", str(tmp_path / "n.npz")])
+    assert (
+        main(["infer", "--checkpoint", str(run_dir), "--input", str(tmp_path / "n.npz"), *out]) == 2
+    )
+    assert "error: the image size is unknown" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 def test_visualize_all(run_dir, capsys):
@@ -205,14 +219,18 @@ def test_visualize_all(run_dir, capsys):
     } <= names
     assert main(["visualize", "--checkpoint", str(run_dir), "--list-layers"]) == 0
     assert "end.kan" in capsys.readouterr().out
-    with pytest.raises(ValueError, match="unknown layer"):
-        main(
-            ["visualize", "--checkpoint", str(run_dir), "--what", "activations", "--layer", "nope"]
-        )
+    capsys.readouterr()
+    args = ["visualize", "--checkpoint", str(run_dir), "--what", "activations", "--layer", "nope"]
+    assert main(args) == 2
+    assert capsys.readouterr().err.startswith("error: unknown layer 'nope'")
 
 
-def test_corrupted_checkpoint_through_the_cli(run_dir, tmp_path):
+def test_corrupted_checkpoint_through_the_cli(run_dir, tmp_path, capsys):
     broken = tmp_path / "broken.pt"
     broken.write_bytes((run_dir / "best.pt").read_bytes()[:1000])
+    assert main(["evaluate", "--checkpoint", str(broken)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: checkpoint {broken} is corrupted or truncated")
+    assert err.count("\n") == 1 and "Traceback" not in err
     with pytest.raises(CheckpointError, match="corrupted or truncated"):
-        main(["evaluate", "--checkpoint", str(broken)])
+        main(["--debug", "evaluate", "--checkpoint", str(broken)])

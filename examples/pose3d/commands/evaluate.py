@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 from typing import Any
+
+from examples.pose3d.errors import InputError
 
 HELP = "Evaluate a checkpoint: MPJPE/PA-MPJPE per action and overall, PCK/AUC, per clip."
 
@@ -46,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out",
         default=None,
         metavar="DIR",
-        help="output folder (default: <run>/eval-<dataset>-<split>)",
+        help="output folder (default: <run>/eval-<dataset>-<split>); replaced as a whole "
+        "(metrics.json, metrics.md, manifest.json), refused if it holds other files",
     )
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
 
@@ -110,15 +112,17 @@ def run_evaluation(
     from examples.pose3d.skeleton import get_skeleton
     from examples.pose3d.trainer import FrameSet, load_trained_model, predict
 
+    if not 1 <= batch_size <= 1 << 20:
+        raise InputError(f"--batch-size must be in [1, {1 << 20}], got {batch_size}")
     model, config, state = load_trained_model(checkpoint)
     dataset = dataset or config.dataset
     root = root if root is not None else (config.data_root if dataset == config.dataset else None)
     sequences = load_sequences(dataset, split, num_joints=config.num_joints, root=root)
     frames = FrameSet.from_sequences(sequences)
     if frames.targets is None:
-        raise ValueError(f"{dataset}/{split} has no 3D ground truth: use `infer` instead")
+        raise InputError(f"{dataset}/{split} has no 3D ground truth: use `infer` instead")
     if frames.inputs.shape[1] != config.num_joints:
-        raise ValueError(
+        raise InputError(
             f"{dataset}/{split} has {frames.inputs.shape[1]} joints but the model "
             f"was trained with {config.num_joints}"
         )
@@ -151,25 +155,36 @@ def run_evaluation(
     return results, config
 
 
+#: The names evaluate writes into its output folder.
+OWN_FILES = r"metrics\.json|metrics\.md|manifest\.json"
+
+
 def main(args: argparse.Namespace) -> int:
     import torch
 
+    from examples.pose3d.fileio import OutputSet, atomic_write_json, atomic_write_text
+
+    if args.threads < 0:
+        raise InputError(f"--threads must be >= 0, got {args.threads}")
+    ckpt = Path(args.checkpoint)
+    run_dir = ckpt if ckpt.is_dir() else ckpt.parent
+    if args.out:  # checked before the (long) evaluation, and again before writing
+        OutputSet(args.out, tool="evaluate", own=OWN_FILES)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     results, config = run_evaluation(
         args.checkpoint, args.dataset, args.split, args.root, args.flip_test, args.batch_size
     )
-    ckpt = Path(args.checkpoint)
-    run_dir = ckpt if ckpt.is_dir() else ckpt.parent
     out = Path(args.out) if args.out else run_dir / f"eval-{results['dataset']}-{args.split}"
-    out.mkdir(parents=True, exist_ok=True)
     title = (
         f"PoseKAN ({config.variant}, F={config.hidden}) on {results['dataset']} "
         f"{args.split}, epoch {results['epoch']}"
     )
     md = format_markdown(results, title)
-    (out / "metrics.json").write_text(json.dumps(results, indent=2))
-    (out / "metrics.md").write_text(md + "\n")
+    info = {"checkpoint": str(args.checkpoint), "split": args.split}
+    with OutputSet(out, tool="evaluate", own=OWN_FILES, info=info) as staging:
+        atomic_write_json(staging / "metrics.json", results)
+        atomic_write_text(staging / "metrics.md", md + "\n")
     print(md)
     print(
         f"inference {results['inference_samples_per_s']:.0f} samples/s "

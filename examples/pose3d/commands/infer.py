@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from examples.pose3d.errors import InputError
 
 HELP = "Lift 2D keypoints (npz/JSON, pixels, COCO-17 or Human3.6M order) to 3D (npz/JSON/PNG)."
 
@@ -53,7 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         nargs="*",
         default=[0],
-        help="frame indices to render as PNG (none: no pictures)",
+        help="frame indices to render as PNG (negative: from the end; none: no pictures); "
+        "checked against the input before anything is written",
     )
     parser.add_argument(
         "--flip-test",
@@ -61,36 +63,68 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action=argparse.BooleanOptionalAction,
         help="test-time flip averaging (default: as in training)",
     )
-    parser.add_argument("--out", default="outputs/infer", metavar="DIR", help="output folder")
+    parser.add_argument(
+        "--out",
+        default="outputs/infer",
+        metavar="DIR",
+        help="output folder; replaced as a whole (poses_3d.npz, poses_3d.json, the PNGs, "
+        "manifest.json) so it never mixes two runs; refused if it holds other files",
+    )
 
 
 def read_keypoints(path: str | Path) -> tuple[np.ndarray, tuple[int, int] | None, str | None]:
-    """Keypoints ``(T, J, 2)`` in pixels, and the image size and joint order stored with them."""
+    """Keypoints ``(T, J, 2)`` in pixels, and the image size and joint order stored with them.
+
+    Raises:
+        FileNotFoundError: No such file.
+        InputError: An unreadable file, missing or malformed keypoints, 0 frames, a
+            non-finite value (naming the frames), a bad image size; each names the file.
+    """
+    from examples.pose3d.datasets.safe_npz import read_plain_npz
+    from examples.pose3d.fileio import read_json
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"input file not found: {path}")
     if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as data:  # never unpickle user files
-            store: dict[str, Any] = {k: data[k] for k in data.files}
+        store: Any = read_plain_npz(path, "input file")  # never unpickle user files
     elif path.suffix == ".json":
-        store = json.loads(path.read_text())
+        store = read_json(path, "input file")
     else:
-        raise ValueError(f"input must be .npz or .json, got {path.name!r}")
+        raise InputError(f"input must be .npz or .json, got {path.name!r}")
+    if not isinstance(store, dict):
+        raise InputError(f"{path} must hold a mapping with 'keypoints', got {type(store).__name__}")
     key = next((k for k in ("keypoints_2d", "keypoints") if k in store), None)
     if key is None:
-        raise ValueError(
+        raise InputError(
             f"{path} has no 'keypoints' or 'keypoints_2d' entry; found {sorted(store)}"
         )
-    kp = np.asarray(store[key], dtype=np.float32)
+    try:
+        kp = np.asarray(store[key], dtype=np.float32)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: {key} must be an array of numbers (T, J, 2) or (J, 2)") from None
     if kp.ndim == 2:
         kp = kp[None]
     if kp.ndim != 3 or kp.shape[-1] != 2:
-        raise ValueError(f"keypoints must have shape (T, J, 2) or (J, 2), got {kp.shape}")
+        raise InputError(f"{path}: keypoints must have shape (T, J, 2) or (J, 2), got {kp.shape}")
+    if kp.shape[0] == 0:
+        raise InputError(f"{path}: {key} has 0 frames; expected at least one")
+    bad = ~np.isfinite(kp).reshape(kp.shape[0], -1).all(axis=1)
+    if bad.any():
+        frames = np.flatnonzero(bad)
+        shown = ", ".join(map(str, frames[:10])) + (", ..." if len(frames) > 10 else "")
+        raise InputError(
+            f"{path}: non-finite keypoints (NaN or inf) in {len(frames)} frame(s): {shown}; "
+            "drop or fill those frames (e.g. missed detections) first"
+        )
     size = store.get("image_size")
     if size is not None:
-        size = np.ravel(np.asarray(size))
-        if size.shape != (2,) or (size <= 0).any():
-            raise ValueError(f"image_size must be (w, h) > 0, got {store['image_size']}")
+        try:
+            size = np.ravel(np.asarray(size, dtype=np.float64))
+        except (TypeError, ValueError):
+            size = np.zeros(0)
+        if size.shape != (2,) or not np.isfinite(size).all() or (size <= 0).any():
+            raise InputError(f"{path}: image_size must be (w, h) > 0, got {store['image_size']!r}")
         size = (int(size[0]), int(size[1]))
     order = store.get("joint_order")
     order = None if order is None else {"coco": "coco17"}.get(str(order), str(order))
@@ -107,7 +141,7 @@ def to_model_layout(
     if layout == "auto":
         layout = {16: "h36m", 17: assume17}.get(j, "")
         if not layout:
-            raise ValueError(
+            raise InputError(
                 f"cannot guess the layout of {j}-joint keypoints: expected 16 "
                 f"(Human3.6M-16) or 17 (Human3.6M-17 or COCO-17)"
             )
@@ -115,34 +149,51 @@ def to_model_layout(
         from examples.pose3d.datasets.coco import coco_to_h36m
 
         if j != 17:
-            raise ValueError(f"COCO-17 input needs 17 joints, got {j}")
+            raise InputError(f"COCO-17 input needs 17 joints, got {j}")
         return coco_to_h36m(kp, num_joints).astype(np.float32)
     if layout != "h36m":
-        raise ValueError(f"layout must be 'h36m' or 'coco17', got {layout!r}")
+        raise InputError(f"layout must be 'h36m' or 'coco17', got {layout!r}")
     if j == num_joints:
         return kp
     if j == 17 and num_joints == 16:
         return np.asarray(reduce_to(kp, 16))
-    raise ValueError(f"the model expects {num_joints} joints, the input has {j} (layout {layout})")
+    raise InputError(f"the model expects {num_joints} joints, the input has {j} (layout {layout})")
+
+
+#: The names infer writes into its output folder (besides manifest.json).
+OWN_FILES = r"poses_3d\.npz|poses_3d\.json|frame-\d{5}\.png|manifest\.json"
 
 
 def main(args: argparse.Namespace) -> int:
+    import io
     import time
 
     from examples.pose3d import plots
     from examples.pose3d.camera import normalize_screen_coordinates
+    from examples.pose3d.fileio import OutputSet, atomic_write, atomic_write_json
     from examples.pose3d.skeleton import get_skeleton
     from examples.pose3d.trainer import load_trained_model, predict
 
-    model, config, _ = load_trained_model(args.checkpoint)
+    # Everything is checked before anything is written.
+    out = OutputSet(args.out, tool="infer", own=OWN_FILES, info={"input": str(args.input)})
+    if args.image_size is not None and min(args.image_size) <= 0:
+        raise InputError(f"--image-size must be two sizes > 0, got {args.image_size}")
     kp_px, size, order = read_keypoints(args.input)
+    n = len(kp_px)
+    wrong = [f for f in args.frames if not -n <= f < n]
+    if wrong:
+        raise InputError(
+            f"--frames {' '.join(map(str, wrong))} out of range: {args.input} has {n} frame(s) "
+            f"(valid: {-n} to {n - 1})"
+        )
     if args.image_size is not None:
         size = tuple(args.image_size)
     if size is None:
-        raise ValueError(
+        raise InputError(
             "the image size is unknown: pass --image-size W H or store "
             "'image_size' in the input file"
         )
+    model, config, _ = load_trained_model(args.checkpoint)
     layout = order if args.layout == "auto" and order else args.layout
     kp_px = to_model_layout(kp_px, layout, config.num_joints, args.assume17)
     kp = np.asarray(normalize_screen_coordinates(kp_px, w=size[0], h=size[1]), dtype=np.float32)
@@ -151,37 +202,41 @@ def main(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     poses = predict(model, kp, skeleton, flip)
     elapsed = time.perf_counter() - t0
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    np.savez(
-        out / "poses_3d.npz",
-        poses_3d=poses,
-        keypoints_2d=kp_px,
-        joint_names=np.array(skeleton.names),
-        image_size=np.array(size),
-    )
-    (out / "poses_3d.json").write_text(
-        json.dumps(
+    bad = np.flatnonzero(~np.isfinite(poses).reshape(n, -1).all(axis=1))
+    if len(bad):
+        raise InputError(
+            f"the model gave non-finite poses for {len(bad)} frame(s) of {args.input} "
+            f"(first: {bad[0]}): are the keypoints in pixels of a {size[0]}x{size[1]} image?"
+        )
+    with out as staging:
+        buffer = io.BytesIO()
+        np.savez(
+            buffer,
+            poses_3d=poses,
+            keypoints_2d=kp_px,
+            joint_names=np.array(skeleton.names),
+            image_size=np.array(size),
+        )
+        atomic_write(staging / "poses_3d.npz", lambda fh: fh.write(buffer.getbuffer()))
+        atomic_write_json(
+            staging / "poses_3d.json",
             {
                 "unit": "mm, root-relative, camera coordinates",
+                "input": str(args.input),
                 "joint_names": list(skeleton.names),
-                "poses_3d": np.round(poses, 2).tolist(),
-            }
+                "poses_3d": np.round(poses.astype(np.float64), 2).tolist(),
+            },
+            indent=None,
         )
-    )
-    for f in args.frames:
-        if not -len(poses) <= f < len(poses):
-            raise ValueError(f"frame {f} out of range: the input has {len(poses)} frames")
-        path = plots.pose_figure(
-            kp_px[f],
-            poses[f],
-            skeleton,
-            out / f"frame-{f % len(poses):05d}.png",
-            title=f"frame {f}",
-        )
+        pictures = []
+        for f in dict.fromkeys(f % n for f in args.frames):
+            name = f"frame-{f:05d}.png"
+            plots.pose_figure(kp_px[f], poses[f], skeleton, staging / name, title=f"frame {f}")
+            pictures.append(out.folder / name)
+    for path in pictures:
         print(f"wrote {path}")
     print(
-        f"lifted {len(poses)} frames in {elapsed:.3f}s ({len(poses) / max(elapsed, 1e-9):.0f} "
-        f"frames/s); wrote {out / 'poses_3d.npz'} and {out / 'poses_3d.json'}"
+        f"lifted {n} frames in {elapsed:.3f}s ({n / max(elapsed, 1e-9):.0f} "
+        f"frames/s); wrote {out.folder / 'poses_3d.npz'} and {out.folder / 'poses_3d.json'}"
     )
     return 0

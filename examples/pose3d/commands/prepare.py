@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
+
+from examples.pose3d.errors import InputError
 
 HELP = (
     "Check (or rebuild) a dataset and print its summary: clips, sequences, frames, joints "
@@ -99,7 +100,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _options(args: argparse.Namespace) -> dict[str, object]:
-    cams = [int(c) for c in args.cameras.split(",")] if args.cameras else None
+    try:
+        cams = [int(c) for c in args.cameras.split(",")] if args.cameras else None
+    except ValueError:
+        raise InputError(f"--cameras must be integers like 0,2, got {args.cameras!r}") from None
     if args.dataset == "embedded":
         return {"noise": args.noise, "noise_seed": args.noise_seed, "cameras": cams}
     if args.dataset.startswith("h36m"):
@@ -144,12 +148,12 @@ def _converter(args: argparse.Namespace) -> int:
 def main(args: argparse.Namespace) -> int:
     """Load every split, validate it and print the summary; returns the exit code."""
     from examples.pose3d.datasets import load_sequences
+    from examples.pose3d.fileio import atomic_write_json
 
     start = time.perf_counter()
     if args.rebuild or args.check_converter:
         if args.dataset != "embedded":
-            print("--rebuild and --check-converter apply to --dataset embedded only")
-            return 2
+            raise InputError("--rebuild and --check-converter apply to --dataset embedded only")
         if _converter(args):
             return 1
     summary: dict[str, object] = {"dataset": args.dataset, "num_joints": args.num_joints}
@@ -186,5 +190,5 @@ def main(args: argparse.Namespace) -> int:
             print(f"  {name} clips: {', '.join(s['clip_names'])}")
     print(f"checked in {summary['seconds']:.2f} s")
     if args.json:
-        Path(args.json).write_text(json.dumps(summary, indent=2))
+        atomic_write_json(args.json, summary)
     return 0

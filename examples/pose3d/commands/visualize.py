@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
+
+from examples.pose3d.errors import InputError
 
 HELP = "Pictures of a run: samples, training curves, KAN activations, filter response."
 KINDS = ("samples", "curves", "activations", "filter")
@@ -63,7 +64,7 @@ def _run_dir(args: argparse.Namespace) -> Path | None:
 
 def _need_model(args: argparse.Namespace, kind: str) -> None:
     if not args.checkpoint:
-        raise ValueError(f"--what {kind} needs --checkpoint")
+        raise InputError(f"--what {kind} needs --checkpoint")
 
 
 def draw_samples(model: Any, config: Any, args: argparse.Namespace, out: Path) -> Path:
@@ -84,7 +85,7 @@ def draw_samples(model: Any, config: Any, args: argparse.Namespace, out: Path) -
         load_sequences(dataset, args.split, num_joints=config.num_joints, root=root)
     )
     if frames.targets is None:
-        raise ValueError(f"{dataset}/{args.split} has no 3D ground truth for a sample grid")
+        raise InputError(f"{dataset}/{args.split} has no 3D ground truth for a sample grid")
     # Spread the samples over the split (different clips), deterministically.
     idx = np.linspace(0, len(frames) - 1, max(1, args.num_samples)).round().astype(int)
     sub = frames.subset(idx)
@@ -102,7 +103,7 @@ def draw_activations(model: Any, layer: str | None, out: Path) -> Path:
     layers = model.kan_layers()
     name = layer or next((n for n in layers if n.startswith("blocks.0.")), next(iter(layers)))
     if name not in layers:
-        raise ValueError(f"unknown layer {name!r}; expected one of {list(layers)}")
+        raise InputError(f"unknown layer {name!r}; expected one of {list(layers)}")
     xs, ys = layers[name].activation_curves(num_points=101)
     xs, ys = (t.detach().cpu().numpy() for t in (xs, ys))
     return plots.activation_curves(
@@ -139,8 +140,11 @@ def draw_filter(s: float, out: Path) -> Path:
 
 def main(args: argparse.Namespace) -> int:
     from examples.pose3d import plots
+    from examples.pose3d.fileio import read_json
     from examples.pose3d.trainer import load_trained_model
 
+    if args.num_samples < 1:
+        raise InputError(f"--num-samples must be >= 1, got {args.num_samples}")
     kinds = KINDS if "all" in args.what else tuple(args.what)
     run_dir = _run_dir(args)
     model = config = None
@@ -161,7 +165,9 @@ def main(args: argparse.Namespace) -> int:
                 raise FileNotFoundError(
                     f"--what curves needs a run folder with log.json; looked in {run_dir}"
                 )
-            history = json.loads((run_dir / "log.json").read_text())
+            history = read_json(run_dir / "log.json", "training log")
+            if not isinstance(history, list) or not all(isinstance(r, dict) for r in history):
+                raise InputError(f"{run_dir / 'log.json'} must hold a list of epoch rows")
             written.append(plots.training_curves(history, out / "training-curves.png"))
         elif kind == "activations":
             _need_model(args, kind)
@@ -169,7 +175,7 @@ def main(args: argparse.Namespace) -> int:
         elif kind == "filter":
             s = args.s if args.s is not None else (config.s if config else None)
             if s is None:
-                raise ValueError("--what filter needs --s or --checkpoint")
+                raise InputError("--what filter needs --s or --checkpoint")
             written.append(draw_filter(s, out))
     for path in written:
         print(f"wrote {path}")

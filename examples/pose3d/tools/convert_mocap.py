@@ -185,8 +185,10 @@ def save_clips(clips: list[Clip], out: Path) -> None:
     arrays["clip_sources"] = np.array([c.source for c in clips])
     arrays["clip_actions"] = np.array([c.action for c in clips])
     arrays["fps"] = np.array(FPS)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out, **arrays)
+    from examples.pose3d.fileio import atomic_write
+
+    # Into a temporary file that replaces `out`: the shipped file is never left torn.
+    atomic_write(out, lambda fh: np.savez_compressed(fh, **arrays))
 
 
 def main(argv: list[str] | None = None) -> int:
