@@ -78,8 +78,9 @@ def test_propagation_tiny_all_paths_agree(tmp_path: Path) -> None:
         auto = case["methods"]["graphkan auto"]
         if not auto["skipped"]:
             assert set(auto["auto_choice"].values()) <= {"dense", "sparse"}
-        ref = case["methods"][case["reference"]]
-        assert ref["ratio"] == {"fwd": 1.0, "fwdbwd": 1.0}
+        for name, entry in case["methods"].items():  # ratios: see test_reported_ratios_*
+            if entry["skipped"] == {}:
+                assert all(0 < r < float("inf") for r in entry["ratio"].values()), name
     assert "## Goals of issue 3" in (tmp_path / "propagation.md").read_text()
 
 
@@ -151,7 +152,6 @@ def test_kan_tiny_runs_and_reports(tmp_path: Path) -> None:
     )
     assert {"kan.json", "kan.md", "kan.png"} <= {p.name for p in tmp_path.iterdir()}
     shape = payload["shapes"][0]
-    assert shape["methods"][methods[0]]["ratio"] == 1.0
     for name in methods:
         entry = shape["methods"][name]
         if name.startswith("graphkan") and entry["skipped"]:
@@ -170,3 +170,71 @@ def test_kan_shape_parser() -> None:
     assert kan_bench.parse_shape("16384x240x240") == (16384, 240, 240)
     with pytest.raises(Exception, match="1024x240x240"):
         kan_bench.parse_shape("16x0x3")
+
+
+class _FakeTiming:
+    """Stands in for ``interleaved_groups``: every method still runs once, and gets
+    per-round times ``f_m * base * noise_m`` with a known factor ``f_m``. The noise is
+    1 in two of three rounds, so the paired ratio (median over rounds of the per-round
+    ratio) to the reference is exactly ``f_m / f_ref``, while the ratio of the medians
+    would be 1.5 times off: a report that shows the wrong ratio, or the ratio to the
+    wrong method, fails."""
+
+    BASE = (1.0e-3, 3.0e-3, 2.0e-3)
+
+    def __init__(self) -> None:
+        self.factor: dict[str, float] = {}
+        self.reference: list[str] = []
+
+    def __call__(self, methods, reference, call_s, **kwargs):
+        self.reference.append(reference)
+        stats = {}
+        for name, fn in methods.items():
+            fn()
+            factor = self.factor.setdefault(name, 1.0 + 0.25 * len(self.factor))
+            noise = (1.0, 1.0, 1.0) if name == reference else (1.0, 1.0, 1.5)
+            times = [factor * b * k for b, k in zip(self.BASE, noise, strict=True)]
+            stats[name] = harness.summarize(times, number=1)
+        return stats, {name: stats[reference] for name in methods}
+
+
+def test_reported_ratios_are_paired_ratios_to_the_reference(tmp_path, monkeypatch) -> None:
+    fake = _FakeTiming()
+    monkeypatch.setattr(harness, "interleaved_groups", fake)
+    payload = propagation.main(
+        ["--sizes", "random:300:2000", *FAST, "--out-dir", str(tmp_path), "--no-plot"]
+    )
+    case = payload["cases"][0]
+    assert set(fake.reference) == {case["reference"]} == {"torch.sparse CSR x2"}
+    timed = 0
+    for name, entry in case["methods"].items():
+        for mode, ratio in entry["ratio"].items():
+            expected = fake.factor[name] / fake.factor[case["reference"]]
+            assert ratio == pytest.approx(expected, rel=1e-12), (name, mode)
+            timed += 1
+    assert timed >= 6
+
+    fake = _FakeTiming()
+    monkeypatch.setattr(harness, "interleaved_groups", fake)
+    methods = ["floor Linear(9·in, out)", "Linear(in, out)", "graphkan KANLinear"]
+    payload = kan_bench.main(
+        [
+            "--shapes",
+            "32x4x8",
+            *FAST,
+            "--methods",
+            *methods,
+            "--no-memory",
+            "--no-plot",
+            "--exact-shape",
+            "32x4x8",
+            "--out-dir",
+            str(tmp_path / "kan"),
+        ]
+    )
+    entries = payload["shapes"][0]["methods"]
+    assert fake.reference == [methods[0]]
+    for name in fake.factor:
+        expected = fake.factor[name] / fake.factor[methods[0]]
+        assert entries[name]["ratio"] == pytest.approx(expected, rel=1e-12), name
+    assert len(fake.factor) == 3
