@@ -382,3 +382,45 @@ def test_a_state_dict_with_a_broken_grid_is_refused(corrupt, match):
     with pytest.raises(RuntimeError, match=match):
         layer.load_state_dict(state)
     assert torch.equal(layer.grid, before)
+
+
+# ------------------------------------------------------------------ torch.compile
+class _Variants(torch.nn.Module):
+    """Every KANLinear route in one module, so one compilation covers them all."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.layers = torch.nn.ModuleList(
+            [
+                KANLinear(6, 4),
+                KANLinear(6, 4, spline_order=2, spline_scaler=False, bias=False),
+                KANLinear(6, 4, base_activation=torch.nn.GELU),
+                KANLinear(6, 4, out_of_grid="clamp", spline_order=1),
+                KANLinear(6, 4),
+            ]
+        )
+        self.layers[-1].update_grid(torch.randn(100, 6))  # a non-uniform grid
+
+    def forward(self, x):
+        return sum(layer(x) for layer in self.layers)
+
+
+def test_every_route_compiles_in_one_graph_and_matches_eager(backend):
+    torch._dynamo.reset()
+    module = _Variants()
+    x = torch.randn(3, 10, 6)
+    explanation = torch._dynamo.explain(module)(x)
+    assert explanation.graph_break_count == 0 and not explanation.break_reasons
+    assert explanation.graph_count == 1
+    x_eager, x_compiled = x.clone().requires_grad_(), x.clone().requires_grad_()
+    eager = module(x_eager)
+    eager.square().sum().backward()
+    grads = [p.grad.clone() for p in module.parameters()]
+    module.zero_grad()
+    compiled = torch.compile(module, backend="aot_eager", fullgraph=True)(x_compiled)
+    compiled.square().sum().backward()
+    torch.testing.assert_close(compiled, eager)
+    torch.testing.assert_close(x_compiled.grad, x_eager.grad)
+    for got, want in zip((p.grad for p in module.parameters()), grads, strict=True):
+        torch.testing.assert_close(got, want)
