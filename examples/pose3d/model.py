@@ -29,6 +29,7 @@ __all__ = [
     "build_model",
     "count_parameters",
     "official_code_reported_count",
+    "post_refinement_mlp",
 ]
 
 
@@ -265,6 +266,26 @@ def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
 
+def post_refinement_mlp(num_joints: int = 16, hidden: int = 1024) -> nn.Sequential:
+    """The post-refinement module whose parameters the released code's count includes.
+
+    Its structure is that of the ``post_refine`` module of Cai et al., "Exploiting
+    Spatial-temporal Relationships for 3D Pose Estimation via Graph Convolutional
+    Networks" (ICCV 2019), which the code bases of this line of pose lifters carry along:
+    the 3D and 2D poses of all joints, flattened (``3 * 2 * J`` inputs), a hidden layer of
+    1024 units, and a sigmoid score per joint coordinate (``2 * J`` outputs). PoseKAN
+    never calls it; it is built here only to count it (132,128 parameters for 16 joints,
+    the difference between the paper's "5.72M" and the rest of the released count).
+    """
+    return nn.Sequential(
+        nn.Linear(3 * 2 * num_joints, hidden),
+        nn.ReLU(),
+        nn.Dropout(0.5),
+        nn.Linear(hidden, 2 * num_joints),
+        nn.Sigmoid(),
+    )
+
+
 def official_code_reported_count(
     hidden: int = 240,
     num_joints: int = 16,
@@ -275,8 +296,9 @@ def official_code_reported_count(
     """Reconstruct the paper's 5.72M: the official structure plus what its code also counts.
 
     The released code's count adds, per layer, two tensors never used in ``forward``
-    (``W`` of shape (2, in, out) and ``M`` of shape (J, out)) and a post-refinement MLP of
-    132,128 parameters that is counted even when unused.
+    (``W`` of shape (2, in, out) and ``M`` of shape (J, out)) and a post-refinement MLP
+    (:func:`post_refinement_mlp`, counted from its modules) that is counted even when
+    unused.
 
     Returns:
         dict with ``used`` (the honest count of the official structure), ``unused_tensors``,
@@ -287,7 +309,7 @@ def official_code_reported_count(
     used = sum(i * o * per_kan + o + num_joints * num_joints for i, o in dims)
     used += num_blocks * 2 * hidden + 2  # LayerNorms + scalar GRN
     unused = sum(2 * i * o + num_joints * o for i, o in dims)
-    refine = 132_128
+    refine = count_parameters(post_refinement_mlp(num_joints))
     return {
         "used": used,
         "unused_tensors": unused,

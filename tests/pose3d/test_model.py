@@ -11,6 +11,7 @@ from examples.pose3d.model import (
     ScalarGRN,
     count_parameters,
     official_code_reported_count,
+    post_refinement_mlp,
 )
 from examples.pose3d.skeleton import H36M_16, H36M_17
 
@@ -74,6 +75,17 @@ def test_full_size_counts_and_the_papers_5_72m():
     breakdown = official_code_reported_count()
     assert breakdown["used"] == 4_626_645
     assert breakdown["reported"] == 5_717_381  # the paper's "5.72M"
+    # The refinement MLP is counted from its modules, not added as a literal: its two
+    # linear layers (3·2·J -> 1024 -> 2·J), with biases.
+    refine = post_refinement_mlp(16)
+    linears = [m for m in refine if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(96, 1024), (1024, 32)]
+    assert breakdown["refine_mlp"] == 96 * 1024 + 1024 + 1024 * 32 + 32 == 132_128
+    assert (
+        official_code_reported_count(num_joints=17)["refine_mlp"]
+        == count_parameters(post_refinement_mlp(17))
+        == 102 * 1024 + 1024 + 1024 * 34 + 34
+    )
     paper = PoseKAN(edge_index, 16, variant="paper")
     assert count_parameters(paper) == 13_844_403  # six untied layers per block
 
