@@ -124,7 +124,24 @@ class SpectralModulation(MessagePassing):
     ``s``, so a static graph costs its normalisation once; any change recomputes it. With
     ``cached=True`` the first graph is reused for every later call without that check
     (PyG semantics; only for a graph that never changes). Under :func:`torch.compile`
-    the operator is recomputed inside the compiled graph.
+    the operator is recomputed inside the compiled graph, and the sparse method, whose
+    torch.sparse tensors TorchDynamo cannot trace, computes each product from the edge
+    list (gather, scale, scatter-add: the same sums, which inductor fuses into one loop);
+    every method compiles with ``fullgraph=True``. On the ``meta`` device the sparse
+    method takes the edge-list form as well, and no value is read back to the host.
+
+    Dtypes: the output has the dtype of ``x`` on every method. Propagation is not an
+    autocast op: under :func:`torch.autocast` it runs in the dtype of its input (a float32
+    input stays float32, a bfloat16 one stays bfloat16), so the method ``"auto"`` picks
+    never changes the output dtype. float16/bfloat16 inputs of the sparse method are
+    propagated in float32 and cast back (torch has no half-precision CSR product on the
+    CPU), which also keeps the sums accurate.
+
+    Explanations: PyG's explainers (:class:`torch_geometric.explain.Explainer`, which puts
+    a mask on the messages of :meth:`propagate` through ``set_masks``) work with every
+    method: while the module is in explain mode it takes the message-passing path, where
+    each input edge's two messages (one per hop) are scaled by its mask entry
+    (:meth:`explain_message`).
 
     Non-finite features are not hidden: with the sparse methods a NaN or inf reaches the
     nodes within two hops; the dense product spreads it over every node of its graph
