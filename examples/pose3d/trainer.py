@@ -150,8 +150,10 @@ def predict(
     was_training = model.training
     model.eval()
     perm = skeleton.flip_permutation()
+    device = next(model.parameters()).device  # the model's device (see --device)
     out = []
     for chunk in torch.from_numpy(inputs).split(batch_size):
+        chunk = chunk.to(device)
         y = model(chunk)
         if flip_test:
             y = 0.5 * (y + flip_poses(model(flip_poses(chunk, perm)), perm))
@@ -159,7 +161,7 @@ def predict(
     model.train(was_training)
     if not out:
         return np.zeros((0, model.num_joints, 3), dtype=np.float32)
-    return (torch.cat(out) * MM_PER_M).numpy()
+    return (torch.cat(out) * MM_PER_M).cpu().numpy()
 
 
 def configure_torch(config: Config) -> None:
@@ -227,6 +229,7 @@ def train(
     resume: str | Path | None = None,
     data: dict[str, FrameSet] | None = None,
     log: Callable[[str], None] = print,
+    device: torch.device | str | None = None,
 ) -> dict[str, Any]:
     """Train PoseKAN; returns the summary (also written to ``summary.json``).
 
@@ -243,7 +246,10 @@ def train(
             another process is training.
         data: optional ``{"train": FrameSet, "val": FrameSet}`` instead of loading the dataset.
         log: where progress lines go.
+        device: where model, data and loss live (default: the CPU); the checkpoints hold
+            CPU-loadable tensors whatever it is.
     """
+    device = torch.device("cpu" if device is None else device)
     state = None
     lock = None
     changes: dict[str, tuple[Any, Any]] = {}
@@ -261,7 +267,7 @@ def train(
         check_run_free(run_dir)  # cheap and early; the claim below is the atomic one
     held = {"lock": lock}
     try:
-        return _train(config, state, run_dir, held, changes, data, log)
+        return _train(config, state, run_dir, held, changes, data, log, device)
     finally:
         if held["lock"] is not None:
             held["lock"].release()
@@ -282,6 +288,7 @@ def _train(
     changes: dict[str, tuple[Any, Any]],
     data: dict[str, FrameSet] | None,
     log: Callable[[str], None],
+    device: torch.device,
 ) -> dict[str, Any]:
     configure_torch(config)
     skeleton = get_skeleton(config.num_joints)
@@ -310,7 +317,7 @@ def _train(
     seed_everything(config.seed)
     edge_index = skeleton.edge_index()
     log(describe_parameter_counts(config, edge_index))
-    model = build_model(config, edge_index)
+    model = build_model(config, edge_index).to(device)  # before the optimiser and its state
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, amsgrad=True)
     scheduler = torch.optim.lr_scheduler.StepLR(
         optimizer, step_size=config.lr_decay_every, gamma=config.lr_decay
@@ -333,8 +340,8 @@ def _train(
         for key, (old, new) in changes.items():
             log(f"  {key}: {old!r} -> {new!r}")
 
-    x_all = torch.from_numpy(train_set.inputs)
-    y_all = torch.from_numpy(train_set.targets) / MM_PER_M  # the loss works in metres
+    x_all = torch.from_numpy(train_set.inputs).to(device)
+    y_all = torch.from_numpy(train_set.targets).to(device) / MM_PER_M  # the loss works in metres
     perm_flip = skeleton.flip_permutation()
     n = len(train_set)
     log(f"training on {n} frames, validating on {len(val_set)} frames -> {run_dir}")
@@ -355,9 +362,9 @@ def _train(
         )
         loss_sum, seen = 0.0, 0
         for idx in bar:
-            x, y = x_all[idx], y_all[idx]
+            x, y = x_all[idx.to(device)], y_all[idx.to(device)]
             if config.flip_train:
-                mask = torch.rand(len(idx), generator=generator) < 0.5
+                mask = (torch.rand(len(idx), generator=generator) < 0.5).to(device)
                 if bool(mask.any()):
                     x, y = x.clone(), y.clone()
                     x[mask] = flip_poses(x[mask], perm_flip)
@@ -483,12 +490,16 @@ def resume_config(resume: str | Path, overrides: dict[str, Any] | None = None) -
     return Config.from_dict({**saved.to_dict(), **(overrides or {})})
 
 
-def load_trained_model(path: str | Path) -> tuple[PoseKAN, Config, dict[str, Any]]:
+def load_trained_model(
+    path: str | Path, device: torch.device | str | None = None
+) -> tuple[PoseKAN, Config, dict[str, Any]]:
     """Build the model a checkpoint (file or run folder -> ``best.pt``) was trained as.
 
     Before anything is built, the saved config is validated (types and bounds) and
     compared with the shapes of the tensors the file stores
-    (:func:`~examples.pose3d.checkpoint.check_model_state`).
+    (:func:`~examples.pose3d.checkpoint.check_model_state`). The file is read onto the CPU
+    (``map_location``) and the model then moved to ``device`` (default: the CPU), so a
+    checkpoint written on any device loads on any other.
     """
     path = Path(path)
     if path.is_dir():
@@ -498,5 +509,6 @@ def load_trained_model(path: str | Path) -> tuple[PoseKAN, Config, dict[str, Any
     check_model_state(config, state["model"], str(path))
     model = build_model(config, get_skeleton(config.num_joints).edge_index())
     load_model_weights(model, state, str(path))
+    model.to(torch.device("cpu" if device is None else device))
     model.eval()
     return model, config, state

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from examples.pose3d.device import add_device_argument, resolve_device
 from examples.pose3d.errors import InputError
 
 HELP = "Evaluate a checkpoint: MPJPE/PA-MPJPE per action and overall, PCK/AUC, per clip."
@@ -51,6 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(metrics.json, metrics.md, manifest.json), refused if it holds other files",
     )
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    add_device_argument(parser)
 
 
 def _columns(per_action: dict[str, Any]) -> list[tuple[str, str]]:
@@ -103,8 +105,12 @@ def run_evaluation(
     root: str | None = None,
     flip_test: bool | None = None,
     batch_size: int = 1024,
+    device: Any = None,
 ) -> tuple[dict[str, Any], Any]:
-    """Predict and score one split; returns (results, config)."""
+    """Predict and score one split on ``device`` (default: CPU); returns (results, config).
+
+    The metrics are computed in float64 numpy on the host from the predictions.
+    """
     import numpy as np
 
     from examples.pose3d.datasets import load_sequences
@@ -114,7 +120,7 @@ def run_evaluation(
 
     if not 1 <= batch_size <= 1 << 20:
         raise InputError(f"--batch-size must be in [1, {1 << 20}], got {batch_size}")
-    model, config, state = load_trained_model(checkpoint)
+    model, config, state = load_trained_model(checkpoint, device)
     dataset = dataset or config.dataset
     root = root if root is not None else (config.data_root if dataset == config.dataset else None)
     sequences = load_sequences(dataset, split, num_joints=config.num_joints, root=root)
@@ -150,6 +156,7 @@ def run_evaluation(
             "inference_samples_per_s": len(frames) / max(infer_s, 1e-9),
             "metrics_s": metric_s,
             "mean_prediction_norm_mm": float(np.abs(pred).mean()),
+            "device": str(next(model.parameters()).device),
         }
     )
     return results, config
@@ -172,8 +179,10 @@ def main(args: argparse.Namespace) -> int:
         OutputSet(args.out, tool="evaluate", own=OWN_FILES)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
     results, config = run_evaluation(
-        args.checkpoint, args.dataset, args.split, args.root, args.flip_test, args.batch_size
+        args.checkpoint, args.dataset, args.split, args.root, args.flip_test, args.batch_size,
+        device,
     )
     out = Path(args.out) if args.out else run_dir / f"eval-{results['dataset']}-{args.split}"
     title = (

@@ -8,12 +8,14 @@ from typing import Any
 
 import numpy as np
 
+from examples.pose3d.device import add_device_argument, resolve_device
 from examples.pose3d.errors import InputError
 
 HELP = "Lift 2D keypoints (npz/JSON, pixels, COCO-17 or Human3.6M order) to 3D (npz/JSON/PNG)."
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_device_argument(parser)
     parser.add_argument(
         "--checkpoint",
         required=True,
@@ -193,7 +195,7 @@ def main(args: argparse.Namespace) -> int:
             "the image size is unknown: pass --image-size W H or store "
             "'image_size' in the input file"
         )
-    model, config, _ = load_trained_model(args.checkpoint)
+    model, config, _ = load_trained_model(args.checkpoint, resolve_device(args.device))
     layout = order if args.layout == "auto" and order else args.layout
     kp_px = to_model_layout(kp_px, layout, config.num_joints, args.assume17)
     kp = np.asarray(normalize_screen_coordinates(kp_px, w=size[0], h=size[1]), dtype=np.float32)

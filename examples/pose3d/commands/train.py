@@ -12,6 +12,7 @@ from examples.pose3d.config import (
     overrides_from_args,
     resolve_config,
 )
+from examples.pose3d.device import add_device_argument, resolve_device
 from examples.pose3d.errors import InputError
 
 HELP = "Train PoseKAN (paper recipe by default; --preset quick for the main-job budget)."
@@ -46,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--print-config", action="store_true", help="print the resolved config as JSON and exit"
     )
     add_config_arguments(parser)
+    add_device_argument(parser)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -65,5 +67,5 @@ def main(args: argparse.Namespace) -> int:
     if args.print_config:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
-    train(config, resume=args.resume)
+    train(config, resume=args.resume, device=resolve_device(args.device))
     return 0

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from examples.pose3d.device import add_device_argument, resolve_device
 from examples.pose3d.errors import InputError
 
 HELP = "Pictures of a run: samples, training curves, KAN activations, filter response."
@@ -13,6 +14,7 @@ KINDS = ("samples", "curves", "activations", "filter")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_device_argument(parser)
     parser.add_argument(
         "--checkpoint",
         metavar="PATH",
@@ -149,7 +151,7 @@ def main(args: argparse.Namespace) -> int:
     run_dir = _run_dir(args)
     model = config = None
     if args.checkpoint:
-        model, config, _ = load_trained_model(args.checkpoint)
+        model, config, _ = load_trained_model(args.checkpoint, resolve_device(args.device))
     if args.list_layers:
         _need_model(args, "--list-layers")
         print("\n".join(model.kan_layers()))
