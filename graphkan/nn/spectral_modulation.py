@@ -71,6 +71,10 @@ class _SparseProduct(torch.autograd.Function):
         return None, None, torch.sparse.mm(ctx.adj_t, grad)
 
 
+def _autocast_on(device_type: str) -> bool:
+    return torch.amp.is_autocast_available(device_type) and torch.is_autocast_enabled(device_type)
+
+
 def _same_key(old: tuple, new: tuple) -> bool:
     """Memo keys match: the same graph objects (identity), versions and settings."""
     return all(a is b for a, b in zip(old[:3], new[:3], strict=True)) and old[3:] == new[3:]
@@ -406,8 +410,10 @@ class SpectralModulation(MessagePassing):
             raise ValueError(f"x must have shape [N, F] or [B, N, F], got {got}")
         if not x.is_floating_point():
             raise TypeError(f"x must be a floating-point tensor, got {x.dtype}")
-        device_type = x.device.type
-        if torch.amp.is_autocast_available(device_type) and torch.is_autocast_enabled(device_type):
+        # The first test is a cheap "any autocast on?" (the public per-device ones cost
+        # about 1.5 us a call, a tenth of a small dense propagation).
+        if torch._C._is_any_autocast_enabled() and _autocast_on(x.device.type):
+            device_type = x.device.type
             # Propagation is not an autocast op: it runs in the dtype of its input, on
             # every path (autocast would turn only the dense path's matmul into bf16, so
             # the output dtype would depend on the graph size through method="auto", and
