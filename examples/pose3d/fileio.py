@@ -51,8 +51,8 @@ __all__ = [
 
 MANIFEST = "manifest.json"
 #: Temporary names: ``.<name>.<pid>.<random>.tmp`` (files) and ``.<name>.<pid>.<random>.set``
-#: / ``.old`` (staging and retired folders of an OutputSet).
-_TEMP = re.compile(r"^\..+\.(\d+)\.[0-9a-f]{8}\.(tmp|set|old)$")
+#: / ``.old`` (staging and retired folders of an OutputSet); also the older ``.<name>.<pid>.tmp``.
+_TEMP = re.compile(r"^\..+\.(\d+)(\.[0-9a-f]{8})?\.(tmp|set|old)$")
 
 
 def _temp_name(path: Path, kind: str = "tmp") -> Path:
@@ -123,15 +123,25 @@ def _pid_alive(pid: int) -> bool:
 
 
 def remove_orphans(folder: str | Path) -> list[Path]:
-    """Delete the temporaries in ``folder`` left by processes that no longer run."""
+    """Delete the temporaries in ``folder`` left by processes that no longer run.
+
+    A retired output set (``.old``) whose folder is missing (its process died between
+    the two renames of a system without an atomic exchange) is put back, not deleted.
+    """
     folder = Path(folder)
-    removed = []
+    removed: list[Path] = []
     if not folder.is_dir():
         return removed
     for entry in folder.iterdir():
         match = _TEMP.match(entry.name)
         if not match or _pid_alive(int(match.group(1))):
             continue
+        if match.group(3) == "old":
+            original = folder / entry.name[1 : match.start(1) - 1]
+            if not original.exists():
+                os.rename(entry, original)
+                removed.append(entry)
+                continue
         if entry.is_dir() and not entry.is_symlink():
             shutil.rmtree(entry, ignore_errors=True)
         else:

@@ -259,9 +259,12 @@ def train(
         ckpt_path = resume / "last.pt" if resume.is_dir() else resume
         run_dir = ckpt_path.parent
         lock = lock_run_dir(run_dir)  # refused while another process trains this run
-        state = load_checkpoint(ckpt_path)
-        saved = _saved_config(state, ckpt_path)
-        changes = resume_changes(saved, config)
+        try:
+            state = load_checkpoint(ckpt_path)
+            changes = resume_changes(_saved_config(state, ckpt_path), config)
+        except BaseException:
+            lock.release()  # a refused resume gives the run folder back
+            raise
     else:
         run_dir = run_dir_for(config)
         check_run_free(run_dir)  # cheap and early; the claim below is the atomic one
