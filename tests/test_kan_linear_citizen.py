@@ -170,6 +170,11 @@ def test_torch_func_transforms_agree_with_autograd_functional(backend):
     want = torch.autograd.functional.jacobian(layer, x)
     torch.testing.assert_close(torch.func.jacrev(layer)(x), want)
     torch.testing.assert_close(torch.func.jacfwd(layer)(x), want)
+    hessian = torch.func.hessian(lambda x: layer(x).sum())(x)
+    torch.testing.assert_close(
+        hessian, torch.autograd.functional.hessian(lambda x: layer(x).sum(), x)
+    )
+    assert hessian.abs().max() > 0
     v = torch.randn(4, dtype=torch.float64)
     _, tangent = torch.func.jvp(layer, (x,), (v,))
     torch.testing.assert_close(tangent, want @ v)
