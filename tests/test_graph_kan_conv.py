@@ -137,7 +137,6 @@ CUDA = pytest.param(
     "cuda",
     marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here"),
 )
-LEAD_KAN = "needs the lead's KANLinear change of issue 9 (not landed yet)"
 
 
 class TwoLayers(torch.nn.Module):
@@ -248,7 +247,6 @@ def test_layer_on_every_device(device):
     assert xd.grad.device == xd.device and conv.modulation.grad.device == xd.device
 
 
-@pytest.mark.xfail(strict=True, reason=LEAD_KAN + ": device=/dtype= on KANLinear")
 def test_factory_kwargs_reach_every_parameter():
     conv = GraphKANConv(3, 4, learnable_modulation=True, num_edges=10, dtype=torch.float64)
     assert {p.dtype for p in conv.parameters()} == {torch.float64}
@@ -263,7 +261,6 @@ def test_factory_kwargs_reach_every_parameter():
     assert lazy.modulation.device.type == "meta" and lazy.modulation.dtype == torch.float64
 
 
-@pytest.mark.xfail(strict=True, reason=LEAD_KAN + ": lazy in_features=-1 on KANLinear")
 def test_lazy_in_channels():
     torch.manual_seed(0)
     conv = GraphKANConv(-1, 4)
@@ -283,7 +280,6 @@ def test_lazy_in_channels():
         GraphKANConv(0, 4)
 
 
-@pytest.mark.xfail(strict=True, reason=LEAD_KAN + ": KANLinear under autocast")
 def test_autocast():
     """The propagation runs in the input dtype (see SpectralModulation); the KAN follows
     autocast as KANLinear defines it. Tolerance: bf16 has an 8-bit mantissa."""
@@ -296,10 +292,22 @@ def test_autocast():
     torch.testing.assert_close(out.float(), expected, atol=0.05, rtol=0.05)
     out.float().sum().backward()
     assert conv.modulation.grad.dtype == torch.float32 and x.grad.dtype == torch.float32
+    assert conv.kan.spline_weight.grad.dtype == torch.float32
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # a bf16 input, as from autocast
+        half = conv(x.detach().bfloat16(), edge_index)
+    torch.testing.assert_close(half.float(), expected, atol=0.1, rtol=0.05)
 
 
-@pytest.mark.xfail(strict=True, reason=LEAD_KAN + ": double backward of KANLinear")
-def test_gradgradcheck_float64():
+@pytest.mark.parametrize("backend", ["kernels", "torch"])
+def test_gradgradcheck_float64(backend, monkeypatch):
+    """Second order is exact (a gradient penalty through the layer), on both KAN backends."""
+    from graphkan import _kernels
+    from graphkan.nn import _kan_function
+
+    if backend == "torch":
+        monkeypatch.setattr(_kan_function, "_use_kernels", lambda x, order: False)
+    elif not _kernels.available():
+        pytest.skip(f"fused kernels unavailable: {_kernels.unavailable_reason()}")
     torch.manual_seed(0)
     conv = GraphKANConv(3, 2, learnable_modulation=True, num_edges=8).double()
     x = torch.randn(5, 3, dtype=torch.float64, requires_grad=True)
