@@ -24,10 +24,18 @@ if [[ ! -x "$VENV/bin/python" ]]; then
 fi
 PY="$VENV/bin/python"
 
+prebuild_kernels() {
+    # Compile graphkan's fused CPU kernels now rather than on the first forward (30-60 s
+    # once per machine; a no-op when torch's extension cache is current). Without a
+    # compiler graphkan falls back to torch operations, so a failure here is not fatal.
+    "$PY" -m graphkan.kernels build || echo "setup-venv: kernels not built (torch fallback in use)"
+}
+
 want="$(cat "$ROOT/pyproject.toml" "$CONSTRAINTS" | sha256sum | cut -d' ' -f1) extras=$EXTRAS"
 if [[ -f "$STAMP" && "$(cat "$STAMP")" == "$want" ]] && "$PY" -c "import graphkan, torch_geometric" 2>/dev/null
 then
     echo "setup-venv: $VENV is up to date"
+    prebuild_kernels
     exit 0
 fi
 
@@ -55,5 +63,6 @@ echo "setup-venv: installing graphkan (editable) with extras [$EXTRAS]"
 pip_install -e ".[${EXTRAS}]"
 
 echo "$want" > "$STAMP"
+prebuild_kernels
 versions="$("$PY" -c 'import torch, torch_geometric as g; print("torch", torch.__version__, "/ torch-geometric", g.__version__)' 2>/dev/null)"
 echo "setup-venv: done in $((SECONDS - start))s ($versions)"

@@ -19,15 +19,31 @@ Eager calls go to the compiled module directly (:func:`eager_module`); the
 from __future__ import annotations
 
 import os
+import sys
+import time
 import warnings
 from pathlib import Path
 from types import ModuleType
 
 import torch
 
+_NAME = "graphkan_kan_features"
 _SOURCE = Path(__file__).with_name("kan_features.cpp")
 _module: ModuleType | None = None
 _failed: str | None = None
+
+
+def _build_is_current() -> bool:
+    """Whether a compiled library newer than the source is in torch's extension cache (a
+    cheap guess for the message below: torch itself decides by a hash of the sources)."""
+    try:
+        from torch.utils.cpp_extension import _get_build_directory
+
+        libraries = list(Path(_get_build_directory(_NAME, False)).glob(f"{_NAME}*.so"))
+    except Exception:  # noqa: BLE001 - only decides whether to print a notice
+        return False
+    source_time = _SOURCE.stat().st_mtime
+    return any(library.stat().st_mtime >= source_time for library in libraries)
 
 
 def _load() -> ModuleType | None:
@@ -40,12 +56,25 @@ def _load() -> ModuleType | None:
     try:
         from torch.utils.cpp_extension import load
 
-        _module = load(
-            name="graphkan_kan_features",
-            sources=[str(_SOURCE)],
-            extra_cflags=["-O3"],
-            verbose=False,
-        )
+        # The first use on a machine compiles for 30-60 s: say so, instead of a silent
+        # freeze. Processes that start together (torchrun) wait for one build: torch's
+        # loader holds a lock file in the build folder while it compiles.
+        announce = not _build_is_current()
+        if announce:
+            print(
+                "graphkan: compiling the fused CPU kernels (once per machine, about a "
+                "minute; `python -m graphkan.kernels build` does it ahead of time)...",
+                file=sys.stderr,
+                flush=True,
+            )
+        start = time.perf_counter()
+        _module = load(name=_NAME, sources=[str(_SOURCE)], extra_cflags=["-O3"], verbose=False)
+        if announce:
+            print(
+                f"graphkan: kernels ready in {time.perf_counter() - start:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
     except Exception as error:  # no compiler, no ninja, ...: fall back, say why once
         _failed = f"{type(error).__name__}: {error}"
         warnings.warn(
