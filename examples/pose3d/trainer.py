@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from examples.pose3d import distributed
 from examples.pose3d.checkpoint import (
     CheckpointError,
     check_model_state,
@@ -248,32 +249,62 @@ def train(
         log: where progress lines go.
         device: where model, data and loss live (default: the CPU); the checkpoints hold
             CPU-loadable tensors whatever it is.
+
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) every process calls this: they join one process
+    group (:mod:`examples.pose3d.distributed`: gloo on CPU, nccl on CUDA with one GPU per
+    process), train a ``DistributedDataParallel`` model on their share of every global
+    batch of ``config.batch_size`` frames, and reduce the loss and the validation
+    predictions across ranks; only rank 0 logs, shows progress, locks the run folder and
+    writes to it. The checkpoints are the same whatever the number of processes, so a run
+    resumes under any number of them.
     """
     device = torch.device("cpu" if device is None else device)
+    ctx = distributed.setup(device)
+    device = ctx.device
+    if not ctx.is_main:
+        log = _silent
     state = None
     lock = None
     changes: dict[str, tuple[Any, Any]] = {}
-    config.validate()
-    if resume is not None:
-        resume = Path(resume)
-        ckpt_path = resume / "last.pt" if resume.is_dir() else resume
-        run_dir = ckpt_path.parent
-        lock = lock_run_dir(run_dir)  # refused while another process trains this run
-        try:
-            state = load_checkpoint(ckpt_path)
-            changes = resume_changes(_saved_config(state, ckpt_path), config)
-        except BaseException:
-            lock.release()  # a refused resume gives the run folder back
-            raise
-    else:
-        run_dir = run_dir_for(config)
-        check_run_free(run_dir)  # cheap and early; the claim below is the atomic one
-    held = {"lock": lock}
+    ok = False
     try:
-        return _train(config, state, run_dir, held, changes, data, log, device)
+        config.validate()
+        if config.batch_size % ctx.world_size:
+            raise InputError(
+                f"--batch-size {config.batch_size} (the global batch) must be a multiple of "
+                f"the number of processes, {ctx.world_size}"
+            )
+        if resume is not None:
+            resume = Path(resume)
+            ckpt_path = resume / "last.pt" if resume.is_dir() else resume
+            run_dir = ckpt_path.parent
+            if ctx.is_main:  # refused while another process trains this run
+                lock = lock_run_dir(run_dir)
+            try:
+                state = load_checkpoint(ckpt_path)
+                changes = resume_changes(_saved_config(state, ckpt_path), config)
+            except BaseException:
+                if lock is not None:  # a refused resume gives the run folder back
+                    lock.release()
+                raise
+        else:
+            run_dir = run_dir_for(config)
+            if ctx.is_main:
+                check_run_free(run_dir)  # cheap and early; the claim below is the atomic one
+        held = {"lock": lock}
+        try:
+            summary = _train(config, state, run_dir, held, changes, data, log, device, ctx)
+        finally:
+            if held["lock"] is not None:
+                held["lock"].release()
+        ok = True
+        return summary
     finally:
-        if held["lock"] is not None:
-            held["lock"].release()
+        distributed.teardown(ctx, barrier=ok)
+
+
+def _silent(message: str) -> None:
+    """The log of ranks other than 0."""
 
 
 def _saved_config(state: dict[str, Any], source: Path) -> Config:
@@ -292,6 +323,7 @@ def _train(
     data: dict[str, FrameSet] | None,
     log: Callable[[str], None],
     device: torch.device,
+    ctx: distributed.Context,
 ) -> dict[str, Any]:
     configure_torch(config)
     skeleton = get_skeleton(config.num_joints)
@@ -312,10 +344,11 @@ def _train(
                 f"the {name} split has {frames.inputs.shape[1]} joints, the config "
                 f"expects num_joints={config.num_joints}"
             )
-    if held["lock"] is None:  # a new run: claim the folder now that its inputs are known good
-        held["lock"] = claim_run_dir(run_dir)
-    remove_orphans(run_dir)
-    atomic_write_json(run_dir / "config.json", config.to_dict())
+    if ctx.is_main:
+        if held["lock"] is None:  # a new run: claim the folder now that its inputs are good
+            held["lock"] = claim_run_dir(run_dir)
+        remove_orphans(run_dir)
+        atomic_write_json(run_dir / "config.json", config.to_dict())
 
     seed_everything(config.seed)
     edge_index = skeleton.edge_index()
@@ -342,6 +375,19 @@ def _train(
         log(f"resumed {run_dir} after epoch {start_epoch}")
         for key, (old, new) in changes.items():
             log(f"  {key}: {old!r} -> {new!r}")
+    if ctx.rank > 0:  # own dropout masks per rank (rank 0 keeps the one-process stream)
+        torch.manual_seed(config.seed + 1_000_003 * ctx.rank + start_epoch)
+    # DDP: gradients averaged over the ranks in backward; `model` stays the plain module
+    # (validation, checkpoints: the same state_dict keys for any number of processes).
+    net = model
+    if ctx.distributed:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
+    # Every rank draws the same permutation per epoch (seed + epoch) and keeps its share:
+    # the ranks' k-th batches together are the k-th global batch of a one-process run.
+    sampler = distributed.sampler(ctx, len(train_set), seed=config.seed + 1)
+    rank_batch = config.batch_size // ctx.world_size
 
     x_all = torch.from_numpy(train_set.inputs).to(device)
     y_all = torch.from_numpy(train_set.targets).to(device) / MM_PER_M  # the loss works in metres
@@ -353,13 +399,16 @@ def _train(
     for epoch in range(start_epoch + 1, config.epochs + 1):
         model.train()
         t0 = time.perf_counter()
-        order = torch.randperm(n, generator=generator)
-        batches = order.split(config.batch_size)
+        sampler.set_epoch(epoch)
+        batches = torch.tensor(list(sampler), dtype=torch.long).split(rank_batch)
+        # One flip decision per frame and epoch, the same on every rank.
+        generator.manual_seed(config.seed + 1 + epoch)
+        flips = torch.rand(n, generator=generator) < 0.5
         bar = tqdm(
             batches,
             desc=f"epoch {epoch}/{config.epochs}",
             leave=False,
-            disable=not config.progress,
+            disable=not (config.progress and ctx.is_main),
             file=sys.stderr,
             dynamic_ncols=True,
         )
@@ -367,12 +416,12 @@ def _train(
         for idx in bar:
             x, y = x_all[idx.to(device)], y_all[idx.to(device)]
             if config.flip_train:
-                mask = (torch.rand(len(idx), generator=generator) < 0.5).to(device)
+                mask = flips[idx].to(device)
                 if bool(mask.any()):
                     x, y = x.clone(), y.clone()
                     x[mask] = flip_poses(x[mask], perm_flip)
                     y[mask] = flip_poses(y[mask], perm_flip)
-            loss = pose_loss(model(x), y, config.alpha)
+            loss = pose_loss(net(x), y, config.alpha)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -380,12 +429,17 @@ def _train(
             seen += len(idx)
             bar.set_postfix(loss=f"{loss_sum / seen:.5f}")
         bar.close()
+        loss_sum, seen = distributed.all_reduce_sum(ctx, loss_sum, seen)
+        seen = int(seen)
         train_time = time.perf_counter() - t0
         lr = optimizer.param_groups[0]["lr"]
         scheduler.step()
 
         t1 = time.perf_counter()
-        pred = predict(model, val_set.inputs, skeleton, config.flip_test, config.eval_batch_size)
+        # Each rank predicts its share of the validation frames; all ranks get them all.
+        part = predict(model, val_set.inputs[distributed.shard(ctx, len(val_set))], skeleton,
+                       config.flip_test, config.eval_batch_size)
+        pred = distributed.gather_rows(ctx, torch.from_numpy(part), len(val_set)).numpy()
         metrics = evaluate_poses(pred, val_set.targets, val_set.actions)
         val_time = time.perf_counter() - t1
         improved = metrics["mpjpe"] < best_val
@@ -413,10 +467,11 @@ def _train(
             "generator": generator,
             "extra": extra,
         }
-        if improved:
-            save_checkpoint(run_dir / "best.pt", **common)
-        save_checkpoint(run_dir / "last.pt", **common)  # last: the resume point
-        _write_log(run_dir, history)
+        if ctx.is_main:
+            if improved:
+                save_checkpoint(run_dir / "best.pt", **common)
+            save_checkpoint(run_dir / "last.pt", **common)  # last: the resume point
+            _write_log(run_dir, history)
         log(
             f"epoch {epoch:3d}/{config.epochs}  train loss {row['train_loss']:.5f}  "
             f"val MPJPE {row['val_mpjpe']:7.2f} mm  PA-MPJPE {row['val_pa_mpjpe']:7.2f} mm  "
@@ -424,11 +479,8 @@ def _train(
             f"{row['samples_per_s']:7.1f} samples/s{'  *best' if improved else ''}"
         )
         elapsed_min = (time.perf_counter() - total_start) / 60.0
-        if (
-            config.max_train_minutes > 0
-            and elapsed_min > config.max_train_minutes
-            and (epoch < config.epochs)
-        ):
+        over = config.max_train_minutes > 0 and elapsed_min > config.max_train_minutes
+        if distributed.all_reduce_sum(ctx, float(over))[0] > 0 and epoch < config.epochs:
             stopped_early = epoch
             log(
                 f"time budget: {elapsed_min:.1f} min > max_train_minutes="
@@ -459,8 +511,10 @@ def _train(
         "wall_time_s_this_process": time.perf_counter() - total_start,
         "train_time_s_total": sum(r["train_time_s"] for r in history),
         "mean_samples_per_s": float(np.mean([r["samples_per_s"] for r in history])),
+        "processes": ctx.world_size,
     }
-    atomic_write_json(run_dir / "summary.json", summary)
+    if ctx.is_main:
+        atomic_write_json(run_dir / "summary.json", summary)
     log(f"done: best val MPJPE {best_val:.2f} mm at epoch {best_epoch}; run folder {run_dir}")
     return summary
 
