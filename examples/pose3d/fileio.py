@@ -234,6 +234,11 @@ def check_output_folder(folder: str | Path, tool: str, own: str = "") -> None:
     tool's own file names, as written before manifests existed).
     """
     folder = Path(folder)
+    if folder.is_symlink():
+        raise InputError(
+            f"output folder {folder} is a symbolic link; pass the folder it points to "
+            f"({os.path.realpath(folder)})"
+        )
     if folder.exists() and not folder.is_dir():
         raise InputError(f"output folder {folder} exists and is not a folder")
     if not folder.is_dir():
