@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -97,8 +101,8 @@ def test_cli_json_full_and_mini_batch(tmp_path):
         assert 0.0 <= r["test_accuracy"] <= 1.0
     assert result["models"]["gcn_eqparams"]["parameters"] == pytest.approx(
         result["models"]["graphkan"]["parameters"], rel=0.05)
-    assert main(base + ["--models", "graphkan", "--batch-size", "64"]) == 0
-    assert json.loads(out.read_text())["models"]["graphkan"]["epoch_times_s"]
+    assert main(base + ["--models", "graphkan,gcn", "--match", "width", "--batch-size", "64"]) == 0
+    assert set(json.loads(out.read_text())["models"]) == {"graphkan", "gcn"}
     with pytest.raises(SystemExit, match="full-batch only"):
         main(base + ["--models", "sgconv", "--batch-size", "64"])
 
@@ -110,3 +114,29 @@ def test_cli_errors():
         with pytest.raises(SystemExit, match="CUDA is not available"):
             main(["--num-nodes", "100", "--avg-degree", "2", "--epochs", "1",
                   "--device", "cuda"])
+
+
+def test_torchrun_two_gloo_processes_match_one(tmp_path):
+    """Data-parallel mini-batches: 2 ranks x 16 targets train like 1 process x 32.
+
+    Exact k-hop batches give every target its full-graph output, so the mean of the two
+    ranks' losses (DDP averages their gradients) is the one-process batch's loss; only the
+    order of the floating-point sums differs (gloo's all-reduce), hence a tolerance.
+    """
+    args = ["--num-nodes", "300", "--avg-degree", "4", "--epochs", "2", "--hidden", "8",
+            "--models", "graphkan,gcn", "--match", "width", "--batch-size", "32",
+            "--threads", "1", "--quiet", "--device", "cpu"]
+    assert main([*args, "--json", str(tmp_path / "one.json")]) == 0
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(root)}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           "-m", "examples.large_graph", *args, "--json", str(tmp_path / "two.json")]
+    done = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert done.stdout.count("graph: 300 nodes") == 1  # rank 0 alone reports
+    one = json.loads((tmp_path / "one.json").read_text())["models"]
+    two = json.loads((tmp_path / "two.json").read_text())["models"]
+    for name in ("graphkan", "gcn"):
+        assert two[name]["world_size"] == 2 and one[name]["world_size"] == 1
+        assert two[name]["final_loss"] == pytest.approx(one[name]["final_loss"], rel=1e-4)
+        assert two[name]["test_accuracy"] == pytest.approx(one[name]["test_accuracy"], abs=0.01)

@@ -111,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"error: --{option.replace('_', '-')} must be >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
+    load_at_start = list(os.getloadavg())
     world = int(os.environ.get("WORLD_SIZE", "1"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     device = resolve_device(args.device, local_rank)
@@ -153,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
         if rank == 0:
             _print_table(results)
             if args.json:
-                _write_json(args, data, inputs, generated, results, device, world)
+                _write_json(args, data, inputs, generated, results, device, world,
+                            load_at_start)
     finally:
         if world > 1 and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
@@ -170,7 +172,7 @@ def _print_table(results: dict) -> None:
               f"{r['val_accuracy']:>8.3f}{r['test_accuracy']:>8.3f}")
 
 
-def _write_json(args, data, inputs, generated, results, device, world) -> None:
+def _write_json(args, data, inputs, generated, results, device, world, load_at_start) -> None:
     payload = {
         "command": "python -m examples.large_graph " + " ".join(sys.argv[1:]),
         "config": {k: v for k, v in vars(args).items() if k != "json"},
@@ -185,6 +187,7 @@ def _write_json(args, data, inputs, generated, results, device, world) -> None:
             "device": str(device),
             "cpu_count": os.cpu_count(),
             "torch_threads": torch.get_num_threads(),
+            "load_average_at_start": load_at_start,
             "load_average_at_end": list(os.getloadavg()),
             "platform": platform.platform(),
             "torch": torch.__version__,

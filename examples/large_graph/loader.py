@@ -61,18 +61,23 @@ class KHopCollate:
 
 def khop_loader(index: Tensor, edge_index: Tensor, edge_weight: Tensor | None, num_nodes: int,
                 num_hops: int, batch_size: int, shuffle: bool = True, seed: int = 0,
-                distributed: bool = False) -> DataLoader:
+                num_replicas: int = 1, rank: int = 0) -> DataLoader:
     """A ``DataLoader`` of k-hop batches over the target nodes ``index``.
 
-    ``distributed=True`` gives each rank its own share of the targets through a
-    ``DistributedSampler`` (call ``loader.sampler.set_epoch(epoch)`` every epoch).
+    ``batch_size`` is the *global* batch: with ``num_replicas`` processes (torchrun) each
+    rank gets ``batch_size / num_replicas`` targets of it through a ``DistributedSampler``
+    (call ``loader.sampler.set_epoch(epoch)`` every epoch for a new shuffle). One process
+    uses the same sampler, so that one and several processes see the same global batches:
+    the ranks' exact k-hop batches give the targets' full-graph outputs, so the mean of
+    their losses (DDP averages the gradients) is the one-process batch's loss.
     """
+    if batch_size % num_replicas:
+        raise ValueError(f"the global batch ({batch_size}) must be a multiple of the number "
+                         f"of processes ({num_replicas})")
     collate = KHopCollate(edge_index, edge_weight, num_nodes, num_hops)
-    if distributed:
-        sampler = DistributedSampler(index, shuffle=shuffle, seed=seed, drop_last=False)
-        return DataLoader(index, batch_size=batch_size, sampler=sampler, collate_fn=collate)
-    generator = torch.Generator().manual_seed(seed)
-    return DataLoader(index, batch_size=batch_size, shuffle=shuffle, generator=generator,
+    sampler = DistributedSampler(index, num_replicas=num_replicas, rank=rank, shuffle=shuffle,
+                                 seed=seed, drop_last=False)
+    return DataLoader(index, batch_size=batch_size // num_replicas, sampler=sampler,
                       collate_fn=collate)
 
 

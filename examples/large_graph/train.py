@@ -129,7 +129,13 @@ class GraphInputs:
         self.x = data.x.to(device)
         self.y = data.y.to(device)
 
+    def edges_for(self, model: nn.Module) -> tuple[Tensor, Tensor | None]:
+        """The normalised edge list (``edge_index``, weights) that ``model`` propagates over."""
+        self.for_model(model)
+        return self._cache[model.needs_self_loops]
+
     def for_model(self, model: nn.Module) -> tuple[Tensor, Tensor | None]:
+        """The graph as ``model`` takes it (an edge list, or GCN's CSR ``adj_t``)."""
         loops = model.needs_self_loops
         if loops not in self._cache:
             edge_index = self.data.edge_index
@@ -226,8 +232,9 @@ def make_batches(model: nn.Module, inputs: GraphInputs, cfg: TrainConfig, distri
             "caches A^K X once over the whole graph (use --batch-size 0)"
         )
     hops = exact_hops(base, cfg.num_layers) if cfg.num_hops is None else cfg.num_hops
-    edge_index, edge_weight = inputs.for_model(base)
+    edge_index, edge_weight = inputs.edges_for(base)
     edge_index, edge_weight = edge_index.cpu(), None if edge_weight is None else edge_weight.cpu()
+    rank, world = _distributed()
     train_idx = inputs.data.train_mask.nonzero().view(-1)
     kind = cfg.loader
     if kind == "auto":
@@ -239,12 +246,12 @@ def make_batches(model: nn.Module, inputs: GraphInputs, cfg: TrainConfig, distri
                 "--no-build-isolation, see docs/large_graph.md); --loader khop works without"
             )
         if distributed:
-            rank, world = _distributed()
             train_idx = train_idx[rank::world]
         return neighbor_loader(inputs.data, edge_weight, train_idx, cfg.fanout, hops,
-                               cfg.batch_size), None
+                               cfg.batch_size // world), None
     loader = khop_loader(train_idx, edge_index, edge_weight, inputs.data.num_nodes, hops,
-                         cfg.batch_size, shuffle=True, seed=cfg.seed, distributed=distributed)
+                         cfg.batch_size, shuffle=True, seed=cfg.seed, num_replicas=world,
+                         rank=rank)
     return (lambda: iter(loader)), loader
 
 
@@ -295,7 +302,7 @@ def run_model(label: str, name: str, width: int, inputs: GraphInputs, cfg: Train
                 optimizer.step()
                 epoch_loss = loss.detach()
             else:
-                if loader is not None and distributed:
+                if loader is not None:
                     loader.sampler.set_epoch(epoch)
                 total, count = torch.zeros((), device=device), 0
                 for nodes, sub_index, sub_weight, targets in batches():
