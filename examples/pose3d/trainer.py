@@ -308,10 +308,15 @@ def _silent(message: str) -> None:
 
 
 def _saved_config(state: dict[str, Any], source: Path) -> Config:
+    """The checkpoint's config, validated (types, bounds) and compared with the shapes of
+    the tensors the file stores, so that nothing is built from a config the file's
+    weights do not fit (a hostile file is refused before any allocation)."""
     try:
-        return Config.from_dict(state["config"])
+        config = Config.from_dict(state["config"])
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {source} holds an invalid config: {exc}") from None
+    check_model_state(config, state["model"], str(source))
+    return config
 
 
 def _train(
