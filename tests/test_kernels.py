@@ -65,6 +65,9 @@ CASES = [
     (17, 3, 3, True),
     (24, 10, 3, True),
     (13, 5, 2, True),
+    (3, 4, 2, True),
+    (33, 10, 4, True),
+    (6, 3, 4, True),
     (11, 5, 1, True),
     (10, 4, 3, False),
     (9, 6, 4, False),
@@ -110,20 +113,22 @@ def test_block_and_input_gradient_match_the_torch_path(case, clamp, base, dtype)
     in_features=st.integers(1, 33),
     grid_size=st.integers(1, 12),
     seed=st.integers(0, 2**16),
+    order=st.integers(2, 4),
 )
-def test_cubic_fast_path_equals_scipy(rows, in_features, grid_size, seed):
-    """float64 block of the vectorised path against scipy's B-splines, plane by plane."""
+def test_uniform_fast_path_equals_scipy(rows, in_features, grid_size, seed, order):
+    """float64 block of the vectorised path (orders 2-4) against scipy's B-splines, plane
+    by plane."""
     generator = torch.Generator().manual_seed(seed)
-    grid = make_grid(in_features, grid_size, 3, (-2.0, 3.0), dtype=torch.float64)
+    grid = make_grid(in_features, grid_size, order, (-2.0, 3.0), dtype=torch.float64)
     x = awkward_inputs(rows, in_features, grid, generator)
-    block = kernel_features(x, grid, 3, True, True, False)
+    block = kernel_features(x, grid, order, True, True, False)
     planes = block.view(rows, -1, in_features).numpy()
     xs = x.numpy()
     np.testing.assert_allclose(planes[:, 0], xs / (1 + np.exp(-xs)), rtol=1e-14, atol=1e-15)
     for p in range(in_features):
         t = grid[p].numpy()
-        for i in range(t.size - 4):
-            spline = BSpline.basis_element(t[i : i + 5], extrapolate=False)(xs[:, p])
+        for i in range(t.size - order - 1):
+            spline = BSpline.basis_element(t[i : i + order + 2], extrapolate=False)(xs[:, p])
             np.testing.assert_allclose(planes[:, 1 + i, p], np.nan_to_num(spline), atol=1e-12)
 
 
@@ -149,10 +154,11 @@ def test_non_finite_inputs_in_full_and_partial_groups():
     assert torch.isfinite(grad_x[finite]).all()
 
 
+@pytest.mark.parametrize("order", [2, 3, 4])
 @pytest.mark.parametrize("in_features", [5, 16, 21])
-def test_gradcheck_on_the_fast_path(in_features):
+def test_gradcheck_on_the_fast_path(in_features, order):
     torch.manual_seed(in_features)
-    layer = KANLinear(in_features, 3, grid_size=5).double()
+    layer = KANLinear(in_features, 3, grid_size=5, spline_order=order).double()
     with torch.no_grad():
         layer.spline_weight.normal_()
     x = (torch.rand(4, in_features, dtype=torch.float64) * 2.4 - 1.2).requires_grad_()
@@ -160,9 +166,10 @@ def test_gradcheck_on_the_fast_path(in_features):
     assert torch.autograd.gradcheck(lambda x, *p: layer(x), (x, *params))
 
 
-def test_fast_path_float32_is_close_to_float64():
+@pytest.mark.parametrize("order", [2, 3, 4])
+def test_fast_path_float32_is_close_to_float64(order):
     torch.manual_seed(0)
-    layer = KANLinear(240, 240).double()
+    layer = KANLinear(240, 240, spline_order=order).double()
     x = torch.randn(64, 240, dtype=torch.float64) * 0.6
     exact = layer(x)
     approximate = layer.float()(x.float()).double()
@@ -229,27 +236,29 @@ def isa(request):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("in_features", [8, 21, 40])
-def test_every_vector_variant_matches_the_torch_path(isa, in_features, dtype):
+@pytest.mark.parametrize("order", [2, 3, 4])
+def test_every_vector_variant_matches_the_torch_path(isa, in_features, dtype, order):
     generator = torch.Generator().manual_seed(in_features)
-    grid = make_grid(in_features, 5, 3, (-1.0, 1.0), dtype=dtype)
+    grid = make_grid(in_features, 5, order, (-1.0, 1.0), dtype=dtype)
+    width = 5 + order + 1  # the SiLU plane and G + k bases
     x = awkward_inputs(9, in_features, grid, generator)
     x[3, 5] = float("nan")
     eps = 1e-12 if dtype == torch.float64 else 2e-6
     for clamp in (False, True):
-        args = (x, grid, 3, True, True, clamp)
+        args = (x, grid, order, True, True, clamp)
         block = kernel_features(*args)
         expected = _kan_function.features(*args)
-        nan = torch.isnan(x).repeat(1, 9)
+        nan = torch.isnan(x).repeat(1, width)
         torch.testing.assert_close(block[~nan], expected[~nan], atol=eps, rtol=0)
         grad = torch.randn(block.shape, generator=generator, dtype=dtype)
         grad_x, written = kernel_grad_x(
-            x, grid, grad.clone(), 3, True, True, clamp, write_block=True
+            x, grid, grad.clone(), order, True, True, clamp, write_block=True
         )
-        expected_grad_x = _kan_function.features_grad_x(x, grid, grad, 3, True, True, clamp)
+        expected_grad_x = _kan_function.features_grad_x(x, grid, grad, order, True, True, clamp)
         finite = ~torch.isnan(x)
         scale = expected_grad_x[finite].abs().max().item()
         torch.testing.assert_close(
             grad_x[finite], expected_grad_x[finite], atol=eps * scale, rtol=0
         )
-        assert torch.isnan(grad_x[3, 5]) and torch.isnan(written.view(9, 9, -1)[3, 1:, 5]).all()
+        assert torch.isnan(grad_x[3, 5]) and torch.isnan(written.view(9, width, -1)[3, 1:, 5]).all()
         torch.testing.assert_close(written[~nan], expected[~nan], atol=eps, rtol=0)

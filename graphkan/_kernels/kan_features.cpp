@@ -178,33 +178,54 @@ inline __attribute__((always_inline)) Vec<T, L> vmin(Vec<T, L> a, Vec<T, L> b) {
   return a < b ? a : b;
 }
 
-// N(d) = (max(2 - |d|, 0)^3 - 4 max(1 - |d|, 0)^3) / 6: the two cubic pieces and the
-// zero tail in one branch-free expression (for |d| < 1 it expands to 2/3 - d^2 + |d|^3/2).
-template <typename T, int L>
-inline __attribute__((always_inline)) Vec<T, L> cardinal_cubic(Vec<T, L> d) {
-  const Vec<T, L> zero = {};
-  const Vec<T, L> a = vmax<T, L>(d, -d);
-  const Vec<T, L> outer = vmax<T, L>(T(2) - a, zero), inner = vmax<T, L>(T(1) - a, zero);
-  return (outer * outer * outer - T(4) * (inner * inner * inner)) * T(1.0 / 6.0);
+// The centred cardinal B-spline of order K (degree K) as truncated powers,
+//   N_K(d) = 1/K! sum_j (-1)^j C(K+1, j) max((K+1)/2 - |d| - j, 0)^K,
+// over the j with (K+1)/2 - j > 0: every piece and the zero tail in one branch-free
+// expression (for K = 3: (max(2 - |d|, 0)^3 - 4 max(1 - |d|, 0)^3) / 6). The B-spline
+// B_i of a uniform grid is N_K(pos - i - (K+1)/2), pos = (x - t_0) / h.
+constexpr double binomial(int n, int k) { return k == 0 ? 1.0 : binomial(n - 1, k - 1) * n / k; }
+constexpr double factorial(int n) { return n <= 1 ? 1.0 : n * factorial(n - 1); }
+
+template <typename T, int L, int N>
+inline __attribute__((always_inline)) Vec<T, L> vpow(Vec<T, L> v) {
+  if constexpr (N == 1) return v;
+  else return v * vpow<T, L, N - 1>(v);
 }
 
-// dN/dd = -sign(d) (max(2 - |d|, 0)^2 / 2 - 2 max(1 - |d|, 0)^2).
-template <typename T, int L>
-inline __attribute__((always_inline)) Vec<T, L> cardinal_cubic_slope(Vec<T, L> d) {
+template <typename T, int L, int K, int P>
+inline __attribute__((always_inline)) Vec<T, L> truncated_powers(Vec<T, L> a) {
+  // sum_j (-1)^j C(K+1, j) max(c_j - a, 0)^P / P!, c_j = (K+1)/2 - j
   const Vec<T, L> zero = {};
-  const Vec<T, L> a = vmax<T, L>(d, -d);
-  const Vec<T, L> outer = vmax<T, L>(T(2) - a, zero), inner = vmax<T, L>(T(1) - a, zero);
-  const Vec<T, L> magnitude = T(0.5) * (outer * outer) - T(2) * (inner * inner);
+  Vec<T, L> sum = {};
+  constexpr int terms = K / 2 + 1;
+  for (int j = 0; j < terms; ++j) {
+    const T centre = T(0.5 * (K + 1) - j);
+    const T weight = T((j % 2 ? -1.0 : 1.0) * binomial(K + 1, j) / factorial(P));
+    sum += weight * vpow<T, L, P>(vmax<T, L>(centre - a, zero));
+  }
+  return sum;
+}
+
+template <typename T, int L, int K>
+inline __attribute__((always_inline)) Vec<T, L> cardinal(Vec<T, L> d) {
+  return truncated_powers<T, L, K, K>(vmax<T, L>(d, -d));
+}
+
+// dN_K/dd = -sign(d) 1/(K-1)! sum_j (-1)^j C(K+1, j) max((K+1)/2 - |d| - j, 0)^(K-1), K >= 2
+// (continuous, so the value at a knot needs no convention).
+template <typename T, int L, int K>
+inline __attribute__((always_inline)) Vec<T, L> cardinal_slope(Vec<T, L> d) {
+  const Vec<T, L> magnitude = truncated_powers<T, L, K, K - 1>(vmax<T, L>(d, -d));
   return d < T(0) ? magnitude : -magnitude;
 }
 
-// Per-feature constants of a uniform cubic grid, padded to whole vectors.
+// Per-feature constants of a uniform grid of order k, padded to whole vectors.
 template <typename T>
-struct CubicGrid {
+struct UniformGrid {
   std::vector<T> t0, inv_h, lo, hi;
   int64_t in, padded;
   T last;  // m - 1, the largest position
-  CubicGrid(const T* grid, int64_t in_, int64_t m)
+  UniformGrid(const T* grid, int64_t in_, int64_t m, int k)
       : in(in_), padded((in_ + kMaxLanes - 1) / kMaxLanes * kMaxLanes), last(T(m - 1)) {
     t0.assign(padded, T(0));
     inv_h.assign(padded, T(1));
@@ -214,17 +235,17 @@ struct CubicGrid {
       const T* t = grid + p * m;
       t0[p] = t[0];
       inv_h[p] = T(1) / (t[1] - t[0]);
-      lo[p] = t[3];
-      hi[p] = t[m - 4];
+      lo[p] = t[k];  // the grid range, where clamping stops
+      hi[p] = t[m - k - 1];
     }
   }
 };
 
 // One row of the block, or of its input gradient, for the inputs [p, p + L) (fewer at
 // the end of the row: `count`, through a padded copy). Planes are `in` apart.
-template <typename T, int L, bool kGrad, bool kFull>
-inline __attribute__((always_inline)) Vec<T, L> cubic_chunk(
-    const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+template <typename T, int L, int K, bool kGrad, bool kFull>
+inline __attribute__((always_inline)) Vec<T, L> uniform_chunk(
+    const UniformGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
     int64_t p, int count, int64_t n, bool clamp, bool write_block) {
   typedef Vec<T, L> V;
   const int64_t in = g.in;
@@ -254,10 +275,10 @@ inline __attribute__((always_inline)) Vec<T, L> cubic_chunk(
   const int64_t offset = gate != nullptr ? 1 : 0;
   V acc = {};
   for (int64_t i = 0; i < n; ++i) {
-    const V d = pos - T(i + 2);
+    const V d = pos - T(i + 0.5 * (K + 1));
     T* plane = block + (offset + i) * in + p;
-    if (kGrad) acc += get(grad + (offset + i) * in + p) * cardinal_cubic_slope<T, L>(d);
-    if (write_block) put(plane, cardinal_cubic<T, L>(d));
+    if (kGrad) acc += get(grad + (offset + i) * in + p) * cardinal_slope<T, L, K>(d);
+    if (write_block) put(plane, cardinal<T, L, K>(d));
   }
   if (kGrad) {
     acc *= inv_h;
@@ -278,7 +299,7 @@ inline __attribute__((always_inline)) Vec<T, L> cubic_chunk(
 // input by input, with the four non-zero cubics of each from their span, so that no lane
 // work is wasted. Same values as the vector path up to rounding.
 template <typename T, bool kGrad>
-void cubic_rows_narrow(const CubicGrid<T>& g, const T* x, const T* gate, T* block,
+void cubic_rows_narrow(const UniformGrid<T>& g, const T* x, const T* gate, T* block,
                        const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n,
                        bool clamp, bool write_block) {
   const int64_t in = g.in, offset = gate != nullptr ? 1 : 0, width = n + offset;
@@ -325,9 +346,9 @@ void cubic_rows_narrow(const CubicGrid<T>& g, const T* x, const T* gate, T* bloc
 
 // Rows [begin, end): the block (kGrad false) or the input gradient, optionally writing the
 // block over the gradient it has just read (the backward pass needs both, in that order).
-template <typename T, int L, bool kGrad>
-inline __attribute__((always_inline)) void cubic_rows(
-    const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+template <typename T, int L, int K, bool kGrad>
+inline __attribute__((always_inline)) void uniform_rows(
+    const UniformGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
     int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
   const int64_t in = g.in, width = n + (gate != nullptr ? 1 : 0);
   const int64_t offset = gate != nullptr ? 1 : 0;
@@ -340,11 +361,11 @@ inline __attribute__((always_inline)) void cubic_rows(
     int64_t p = 0;
     Vec<T, L> special = {};
     for (; p + L <= in; p += L)
-      special += cubic_chunk<T, L, kGrad, true>(g, xr, gr, br, dr, out, p, L, n, clamp,
-                                                write_block);
+      special += uniform_chunk<T, L, K, kGrad, true>(g, xr, gr, br, dr, out, p, L, n, clamp,
+                                                     write_block);
     if (p < in)
-      special += cubic_chunk<T, L, kGrad, false>(g, xr, gr, br, dr, out, p,
-                                                 static_cast<int>(in - p), n, clamp, write_block);
+      special += uniform_chunk<T, L, K, kGrad, false>(
+          g, xr, gr, br, dr, out, p, static_cast<int>(in - p), n, clamp, write_block);
     // NaN inputs: their spline features (and input gradients) are NaN, not zero. The sum
     // of x - x over the row is NaN only if some x is NaN or infinite, which keeps the
     // check off the fast path.
@@ -364,30 +385,30 @@ inline __attribute__((always_inline)) void cubic_rows(
 // The row loops compiled three times: for AVX-512 and for AVX2 + FMA (picked at run time
 // when the CPU has them) and for the compiler's baseline ISA, so one build serves every
 // machine. Vectors hold 64 bytes with AVX-512, else 32.
-template <typename T, bool kGrad>
-__attribute__((noinline)) void cubic_rows_baseline(
-    const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+template <typename T, int K, bool kGrad>
+__attribute__((noinline)) void uniform_rows_baseline(
+    const UniformGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
     int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
-  cubic_rows<T, 16 / sizeof(T), kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
-                                       write_block);
+  uniform_rows<T, 16 / sizeof(T), K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
+                                              clamp, write_block);
 }
 
 #if defined(__x86_64__) && defined(__GNUC__)
 #define GRAPHKAN_X86 1
-template <typename T, bool kGrad>
-__attribute__((target("avx2,fma"), noinline)) void cubic_rows_avx2(
-    const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+template <typename T, int K, bool kGrad>
+__attribute__((target("avx2,fma"), noinline)) void uniform_rows_avx2(
+    const UniformGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
     int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
-  cubic_rows<T, 32 / sizeof(T), kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
-                                       write_block);
+  uniform_rows<T, 32 / sizeof(T), K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
+                                              clamp, write_block);
 }
 
-template <typename T, bool kGrad>
-__attribute__((target("avx512f,avx512vl,avx512dq,avx2,fma"), noinline)) void cubic_rows_avx512(
-    const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+template <typename T, int K, bool kGrad>
+__attribute__((target("avx512f,avx512vl,avx512dq,avx2,fma"), noinline)) void uniform_rows_avx512(
+    const UniformGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
     int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
-  cubic_rows<T, 64 / sizeof(T), kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
-                                       write_block);
+  uniform_rows<T, 64 / sizeof(T), K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
+                                              clamp, write_block);
 }
 
 int supported_isa() {  // 2: AVX-512, 1: AVX2 + FMA, 0: baseline
@@ -410,24 +431,45 @@ int isa_level() {
   return level >= 0 ? level : supported_isa();
 }
 
-template <typename T, bool kGrad>
-void cubic_dispatch(const CubicGrid<T>& g, const T* x, const T* gate, T* block, const T* grad,
-                    T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp,
-                    bool write_block) {
-  if (g.in < 8)
+template <typename T, int K, bool kGrad>
+void uniform_dispatch_order(const UniformGrid<T>& g, const T* x, const T* gate, T* block,
+                            const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n,
+                            bool clamp, bool write_block) {
+  if (K == 3 && g.in < 8)
     return cubic_rows_narrow<T, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
                                        write_block);
 #ifdef GRAPHKAN_X86
   const int level = isa_level();
   if (level == 2)
-    return cubic_rows_avx512<T, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
-                                       write_block);
+    return uniform_rows_avx512<T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
+                                            clamp, write_block);
   if (level == 1)
-    return cubic_rows_avx2<T, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
-                                     write_block);
+    return uniform_rows_avx2<T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                          write_block);
 #endif
-  cubic_rows_baseline<T, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
-                                write_block);
+  uniform_rows_baseline<T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                     write_block);
+}
+
+// Orders with a vector path on uniform grids: 2 to 4 (order 1's derivative jumps at the
+// knots, where the span must come from the stored knots: the general scheme does that).
+inline bool has_uniform_path(bool uniform, int k) { return uniform && k >= 2 && k <= 4; }
+
+template <typename T, bool kGrad>
+void uniform_dispatch(const UniformGrid<T>& g, int k, const T* x, const T* gate, T* block,
+                      const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp,
+                      bool write_block) {
+  switch (k) {
+    case 2:
+      return uniform_dispatch_order<T, 2, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
+                                                 clamp, write_block);
+    case 3:
+      return uniform_dispatch_order<T, 3, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
+                                                 clamp, write_block);
+    default:
+      return uniform_dispatch_order<T, 4, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
+                                                 clamp, write_block);
+  }
 }
 
 // The block of rows [begin, end) by the general scheme (any order, any grid).
@@ -503,10 +545,10 @@ template <typename T>
 void features_impl(const T* x, const T* grid, const T* gate, T* out, int64_t rows, int64_t in,
                    int64_t m, int k, bool uniform, bool clamp) {
   const int64_t n = m - k - 1;
-  if (uniform && k == 3) {
-    const CubicGrid<T> g(grid, in, m);
+  if (has_uniform_path(uniform, k)) {
+    const UniformGrid<T> g(grid, in, m, k);
     at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
-      cubic_dispatch<T, false>(g, x, gate, out, nullptr, nullptr, begin, end, n, clamp, true);
+      uniform_dispatch<T, false>(g, k, x, gate, out, nullptr, nullptr, begin, end, n, clamp, true);
     });
     return;
   }
@@ -520,10 +562,10 @@ template <typename T>
 void grad_x_impl(const T* x, const T* grid, T* grad, const T* gate, T* out, int64_t rows,
                  int64_t in, int64_t m, int k, bool uniform, bool clamp, bool write_block) {
   const int64_t n = m - k - 1;
-  if (uniform && k == 3) {
-    const CubicGrid<T> g(grid, in, m);
+  if (has_uniform_path(uniform, k)) {
+    const UniformGrid<T> g(grid, in, m, k);
     at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
-      cubic_dispatch<T, true>(g, x, gate, grad, grad, out, begin, end, n, clamp, write_block);
+      uniform_dispatch<T, true>(g, k, x, gate, grad, grad, out, begin, end, n, clamp, write_block);
     });
     return;
   }
