@@ -136,7 +136,9 @@ class GRN(torch.nn.Module):
                     )
             magnitude = work.abs()
             peak = magnitude.new_zeros(num_graphs, self.channels)
-            peak = _safe_scale(peak.index_reduce(0, batch, magnitude, "amax"))
+            # scatter_reduce rather than index_reduce, which warns that it is in beta.
+            index = batch.unsqueeze(-1).expand_as(magnitude)
+            peak = _safe_scale(peak.scatter_reduce(0, index, magnitude, "amax"))
             squares = work.new_zeros(num_graphs, self.channels)
             squares = squares.index_add(0, batch, (work / peak[batch]).square())
             response = peak * _root(squares)
