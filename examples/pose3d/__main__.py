@@ -1,4 +1,5 @@
-"""Entry point: ``python -m examples.pose3d {prepare,train,evaluate,infer,visualize}``.
+"""Entry point: ``python -m examples.pose3d COMMAND`` (prepare, train, evaluate, infer,
+visualize, compare, ablate).
 
 The user's errors (a bad file or option, missing data, a refused checkpoint, a taken run
 folder, a full disk: :func:`examples.pose3d.errors.is_user_error`) are printed as one

@@ -23,6 +23,11 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 VARIANTS = ("paper", "official")
 
+#: ``model="posekan_official"`` is shorthand for ``model="posekan", variant="official"``
+#: (and no edge modulation, which the official variant does not have): the config stores
+#: the resolved pair, so every checkpoint names one of ``examples.pose3d.model.MODELS``.
+MODEL_ALIASES = {"posekan_official": {"model": "posekan", "variant": "official"}}
+
 #: Options that ``train --resume`` applies when given: they change how the rest of the run
 #: is trained, not what was trained so far. Every other option must equal the run's.
 RESUME_KEYS = (
@@ -35,6 +40,8 @@ RESUME_KEYS = (
     "eval_batch_size",
     "threads",
     "progress",
+    "grid_update_every",
+    "grid_update_until",
 )
 
 #: Inclusive bounds of the integer options. The structural ones keep a config (a
@@ -54,12 +61,15 @@ BOUNDS: dict[str, tuple[int, int]] = {
     "max_train_frames": (0, 1 << 40),
     "max_val_frames": (0, 1 << 40),
     "threads": (0, 4096),
+    "grid_update_every": (0, 1_000_000),
+    "grid_update_until": (0, 1_000_000),
     "seed": (0, 2**63 - 1),
 }
 
 #: Keys that fix the model's structure: a checkpoint only loads into a model whose
 #: configuration agrees on all of them.
 MODEL_KEYS = (
+    "model",
     "variant",
     "num_joints",
     "hidden",
@@ -70,6 +80,8 @@ MODEL_KEYS = (
     "spline_order",
     "learnable_modulation",
     "center_input",
+    "initial_residual",
+    "grid_range",
 )
 
 
@@ -92,6 +104,12 @@ class Config:
     max_train_frames: int = _opt(0, "cap on training frames after the stride (0: all)", "data")
     max_val_frames: int = _opt(0, "cap on validation frames (0: all)", "data")
     # model
+    model: str = _opt(
+        "posekan",
+        "architecture (examples.pose3d.model.MODELS): posekan, posekan_official (= posekan "
+        "with variant official), posegcn, semgcn, modulated_gcn, martinez, mean_pose",
+        "model",
+    )
     variant: str = _opt("paper", "model variant: 'paper' or 'official' (authors' code)", "model")
     hidden: int = _opt(240, "embedding dimension F", "model")
     num_blocks: int = _opt(4, "residual PoseKAN blocks", "model")
@@ -108,6 +126,12 @@ class Config:
     center_input: bool = _opt(
         False, "subtract the root's 2D position from the input (root-relative 2D)", "model"
     )
+    initial_residual: bool = _opt(
+        True, "paper variant: KAN(P H + X) (True) or KAN(P H) (the paper's ablation)", "model"
+    )
+    grid_range: float = _opt(
+        1.0, "the KAN splines' grid is [-grid_range, grid_range] before any grid update", "model"
+    )
     # optimisation
     epochs: int = _opt(30, "training epochs", "train")
     batch_size: int = _opt(64, "mini-batch size", "train")
@@ -121,6 +145,15 @@ class Config:
         0.0,
         "safety valve: stop after the epoch that crosses this much training time (0: off)",
         "train",
+    )
+    grid_update_every: int = _opt(
+        0,
+        "move the KAN grids to the data (KANLinear.update_grid on one training batch) after "
+        "every n-th epoch (0: never)",
+        "train",
+    )
+    grid_update_until: int = _opt(
+        0, "last epoch after which grids are updated (0: no limit)", "train"
     )
     seed: int = _opt(0, "random seed (model init, shuffling, dropout, flips)", "train")
     threads: int = _opt(0, "torch intra-op threads (0: leave torch's default)", "train")
@@ -147,6 +180,19 @@ class Config:
                 raise InputError(f"{f.name} must be of type {kind}, got {value!r}")
             if kind == "float" and not math.isfinite(value):
                 raise InputError(f"{f.name} must be a finite number, got {value!r}")
+        from examples.pose3d.model import MODELS  # the registry lives with the models
+
+        if self.model not in MODELS:
+            raise InputError(
+                f"model must be one of {sorted(MODELS)} (or {sorted(MODEL_ALIASES)}), "
+                f"got {self.model!r}"
+            )
+        if self.model == "posegcn" and self.variant != "paper":
+            raise InputError("model posegcn is the paper variant with linear layers")
+        if not self.initial_residual and self.variant != "paper":
+            raise InputError("initial_residual=False is an option of the paper variant")
+        if not self.grid_range > 0:
+            raise InputError(f"grid_range must be > 0, got {self.grid_range}")
         if self.variant not in VARIANTS:
             raise InputError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.learnable_modulation and self.variant != "paper":
@@ -197,6 +243,10 @@ class Config:
         unknown = sorted(set(map(str, data)) - names)
         if unknown:
             raise InputError(f"unknown config keys {unknown}; expected a subset of {sorted(names)}")
+        data = dict(data)
+        alias = MODEL_ALIASES.get(data.get("model"))
+        if alias is not None:
+            data.update(alias, learnable_modulation=False)  # a paper-variant option
         return cls(**{k: _coerce(cls, k, v) for k, v in data.items()}).validate()
 
 
@@ -220,12 +270,12 @@ def _coerce(cls: type, name: str, value: Any) -> Any:
 
 
 #: Presets. "paper": the published settings. "quick": the README main-job budget
-#: (trains in about six minutes on two shared CPU cores, see docs/pose3d.md).
+#: (trains in about six minutes on two idle CPU cores, see docs/pose3d.md).
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "quick": {
         # Budget: 20 epochs x 16.5k frames of a 64k-parameter model, about 3 minutes on an
-        # idle core (docs/pose3d.md); the time valve keeps a busy machine within budget.
+        # idle core (docs/pose3d.md); the same on a busy machine, only slower.
         "hidden": 32,
         "num_blocks": 2,
         "layers_per_block": 2,
@@ -242,7 +292,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "learnable_modulation": True,
         # One thread: on a busy 2-core machine two OpenMP threads were 10-100x slower.
         "threads": 1,
-        "max_train_minutes": 5.5,
+        # The wall-clock valve (max_train_minutes) is off: the budget is in epochs, so a
+        # seed gives the same numbers on a loaded machine (it stays an option).
     },
 }
 
@@ -289,12 +340,13 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add one option per Config field; defaults are None so only explicit ones override."""
+def add_config_arguments(parser: argparse.ArgumentParser, exclude: tuple[str, ...] = ()) -> None:
+    """Add one option per Config field (but ``exclude``); defaults are None so only
+    explicit ones override."""
     groups: dict[str, argparse._ArgumentGroup] = {}
     defaults = Config()
     for f in fields(Config):
-        if f.name == "preset":
+        if f.name == "preset" or f.name in exclude:
             continue
         group_name = f.metadata["group"]
         if group_name not in groups:

@@ -15,6 +15,7 @@ channels, so the start layer's output is used as ``X`` for the blocks and the en
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -23,6 +24,7 @@ from torch import Tensor, nn
 from graphkan.nn import GRN, GraphKANConv, KANLinear
 
 __all__ = [
+    "MODELS",
     "PoseKAN",
     "OfficialPoseKANLayer",
     "ScalarGRN",
@@ -30,6 +32,7 @@ __all__ = [
     "count_parameters",
     "official_code_reported_count",
     "post_refinement_mlp",
+    "width_for_params",
 ]
 
 
@@ -63,6 +66,7 @@ class OfficialPoseKANLayer(nn.Module):
         s: float = 0.2,
         grid_size: int = 5,
         spline_order: int = 3,
+        grid_range: tuple[float, float] = (-1.0, 1.0),
     ) -> None:
         super().__init__()
         num_joints = adjacency.shape[0]
@@ -79,6 +83,7 @@ class OfficialPoseKANLayer(nn.Module):
             out_channels,
             grid_size=grid_size,
             spline_order=spline_order,
+            grid_range=grid_range,
             base_activation=nn.GELU,
             bias=False,
         )
@@ -140,6 +145,15 @@ class PoseKAN(nn.Module):
         center_input: subtract the root joint's 2D position from the input, so the layers
             see the pose relative to the hip rather than its place in the image
             (default: False, as in the paper).
+        grid_range: the KANs' spline grid range (default: ``(-1, 1)``).
+        residual: the initial residual of the paper variant's layers: ``"input"``
+            (``KAN(P H + X)``) or ``None`` (``KAN(P H)``, the paper's ablation)
+            (default: ``"input"``).
+        make_layer: paper variant only: builds the layer ``(in, out, **options)`` in place
+            of :class:`~graphkan.nn.GraphKANConv` with everything else unchanged; it is
+            called as ``layer(h, edge_index, x0=x0)`` and gets the options ``s``,
+            ``residual`` and, with ``learnable_modulation``, ``learnable_modulation`` and
+            ``num_edges`` (e.g. :class:`~examples.pose3d.baselines.PoseGCNLayer`).
 
     Shapes:
         - x: ``(B, J, 2)`` screen-normalised 2D keypoints -> ``(B, J, 3)`` root-relative 3D
@@ -160,6 +174,9 @@ class PoseKAN(nn.Module):
         dropout: float = 0.2,
         learnable_modulation: bool = False,
         center_input: bool = False,
+        grid_range: tuple[float, float] = (-1.0, 1.0),
+        residual: str | None = "input",
+        make_layer: Callable[..., nn.Module] | None = None,
     ) -> None:
         super().__init__()
         if variant not in ("paper", "official"):
@@ -180,7 +197,12 @@ class PoseKAN(nn.Module):
         self.register_buffer("edge_index", edge_index.clone(), persistent=False)
         self.drop = nn.Dropout(dropout)
         self.act = nn.GELU()
+        grid_range = (float(grid_range[0]), float(grid_range[1]))
         kan = {"s": s, "grid_size": grid_size, "spline_order": spline_order}
+        if make_layer is not None and variant != "paper":
+            raise ValueError("make_layer applies to the paper variant")
+        if residual != "input" and variant != "paper":
+            raise ValueError("residual applies to the paper variant")
 
         if variant == "paper":
             extra = (
@@ -190,7 +212,9 @@ class PoseKAN(nn.Module):
             )
 
             def make(i: int, o: int) -> nn.Module:
-                return GraphKANConv(i, o, residual="input", **kan, **extra)
+                if make_layer is not None:
+                    return make_layer(i, o, s=s, residual=residual, **extra)
+                return GraphKANConv(i, o, residual=residual, grid_range=grid_range, **kan, **extra)
         else:
             if learnable_modulation:
                 raise ValueError(
@@ -202,7 +226,7 @@ class PoseKAN(nn.Module):
             adjacency = ((adjacency + adjacency.T) > 0).float()
 
             def make(i: int, o: int) -> nn.Module:
-                return OfficialPoseKANLayer(i, o, adjacency, **kan)
+                return OfficialPoseKANLayer(i, o, adjacency, grid_range=grid_range, **kan)
 
         self.start = make(2, hidden)
         self.blocks = nn.ModuleList()
@@ -318,9 +342,12 @@ def official_code_reported_count(
     }
 
 
-def build_model(config: Any, edge_index: Tensor) -> PoseKAN:
-    """Build PoseKAN from a :class:`~examples.pose3d.config.Config` (or any object with its
-    model fields)."""
+def _grid_range(config: Any) -> tuple[float, float]:
+    r = float(getattr(config, "grid_range", 1.0))
+    return (-r, r)
+
+
+def _posekan(config: Any, edge_index: Tensor, **options: Any) -> PoseKAN:
     return PoseKAN(
         edge_index,
         num_joints=config.num_joints,
@@ -334,4 +361,113 @@ def build_model(config: Any, edge_index: Tensor) -> PoseKAN:
         dropout=config.dropout,
         learnable_modulation=getattr(config, "learnable_modulation", False),
         center_input=getattr(config, "center_input", False),
+        grid_range=_grid_range(config),
+        residual="input" if getattr(config, "initial_residual", True) else None,
+        **options,
     )
+
+
+def _posegcn(config: Any, edge_index: Tensor) -> PoseKAN:
+    from examples.pose3d.baselines import PoseGCNLayer
+
+    if config.variant != "paper":
+        raise ValueError("posegcn is the paper variant with linear layers (variant='paper')")
+    return _posekan(config, edge_index, make_layer=PoseGCNLayer)
+
+
+def _semgcn(config: Any, edge_index: Tensor) -> nn.Module:
+    from examples.pose3d.baselines import SemGCN
+
+    return SemGCN(
+        edge_index,
+        config.num_joints,
+        config.hidden,
+        config.num_blocks,
+        config.dropout,
+        center_input=getattr(config, "center_input", False),
+    )
+
+
+def _modulated_gcn(config: Any, edge_index: Tensor) -> nn.Module:
+    from examples.pose3d.baselines import ModulatedGCN
+
+    return ModulatedGCN(
+        edge_index,
+        config.num_joints,
+        config.hidden,
+        config.num_blocks,
+        config.dropout,
+        center_input=getattr(config, "center_input", False),
+    )
+
+
+def _martinez(config: Any, edge_index: Tensor) -> nn.Module:
+    from examples.pose3d.baselines import MartinezMLP
+
+    return MartinezMLP(
+        config.num_joints,
+        config.hidden,
+        config.num_blocks,
+        config.dropout,
+        center_input=getattr(config, "center_input", False),
+    )
+
+
+def _mean_pose(config: Any, edge_index: Tensor) -> nn.Module:
+    from examples.pose3d.baselines import MeanPose
+
+    return MeanPose(config.num_joints)
+
+
+#: The architectures ``build_model`` knows, by the config key ``model``. ``posekan`` is
+#: PoseKAN in the config's ``variant`` (``posekan_official`` is the config shorthand for
+#: ``model="posekan", variant="official"``, see :class:`~examples.pose3d.config.Config`).
+#: The baselines read ``hidden``, ``num_blocks``, ``dropout`` and ``center_input``.
+MODELS: dict[str, Callable[[Any, Tensor], nn.Module]] = {
+    "posekan": _posekan,
+    "posegcn": _posegcn,
+    "semgcn": _semgcn,
+    "modulated_gcn": _modulated_gcn,
+    "martinez": _martinez,
+    "mean_pose": _mean_pose,
+}
+
+
+def build_model(config: Any, edge_index: Tensor) -> nn.Module:
+    """Build the model a :class:`~examples.pose3d.config.Config` asks for (its ``model``
+    key, default ``"posekan"``; see :data:`MODELS`), the single factory of the trainer,
+    ``evaluate``, ``infer`` and checkpoint loading."""
+    name = getattr(config, "model", "posekan")
+    if name not in MODELS:
+        raise ValueError(f"model must be one of {sorted(MODELS)}, got {name!r}")
+    return MODELS[name](config, edge_index)
+
+
+def width_for_params(
+    config: Any, edge_index: Tensor, target: int, low: int = 1, high: int = 2048
+) -> int:
+    """The ``hidden`` at which ``build_model(config)`` has the parameter count closest to
+    ``target`` (a bisection over widths; the count grows with the width).
+
+    Used to size a baseline to PoseKAN's count: the width is computed from the modules,
+    never typed in.
+    """
+    from dataclasses import replace
+
+    state = torch.get_rng_state()
+    try:
+
+        def count(h: int) -> int:
+            return count_parameters(build_model(replace(config, hidden=h), edge_index))
+
+        lo, hi = low, high
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if count(mid) < target:
+                lo = mid + 1
+            else:
+                hi = mid
+        best = min({max(low, lo - 1), lo}, key=lambda h: (abs(count(h) - target), h))
+    finally:
+        torch.set_rng_state(state)
+    return best

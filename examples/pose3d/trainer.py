@@ -49,6 +49,7 @@ from examples.pose3d.fileio import (
     lock_run_dir,
     remove_orphans,
 )
+from examples.pose3d.grids import grid_update_due, update_kan_grids
 from examples.pose3d.loss import pose_loss
 from examples.pose3d.metrics import evaluate_poses
 from examples.pose3d.model import PoseKAN, build_model, count_parameters
@@ -209,7 +210,13 @@ def resume_changes(saved: Config, given: Config) -> dict[str, tuple[Any, Any]]:
 
 
 def describe_parameter_counts(config: Config, edge_index: torch.Tensor) -> str:
-    """One line with the honest parameter counts of both variants at this config."""
+    """One line with the honest parameter counts of both variants at this config (of the
+    model itself for the baselines)."""
+    if config.model != "posekan":
+        state = torch.get_rng_state()
+        count = count_parameters(build_model(config, edge_index))
+        torch.set_rng_state(state)
+        return f"parameters of {config.model} at hidden={config.hidden}: {count:,}"
     counts = {}
     state = torch.get_rng_state()  # building the other variant must not shift the seed
     for variant in ("paper", "official"):
@@ -401,6 +408,7 @@ def _train(
     log(f"training on {n} frames, validating on {len(val_set)} frames -> {run_dir}")
     total_start = time.perf_counter()
     stopped_early = 0
+    grid_updates = 0
     for epoch in range(start_epoch + 1, config.epochs + 1):
         model.train()
         t0 = time.perf_counter()
@@ -413,7 +421,8 @@ def _train(
             batches,
             desc=f"epoch {epoch}/{config.epochs}",
             leave=False,
-            disable=not (config.progress and ctx.is_main),
+            # A bar only on a terminal; in a log the epoch line below is the progress.
+            disable=not (config.progress and ctx.is_main and sys.stderr.isatty()),
             file=sys.stderr,
             dynamic_ncols=True,
         )
@@ -439,6 +448,11 @@ def _train(
         train_time = time.perf_counter() - t0
         lr = optimizer.param_groups[0]["lr"]
         scheduler.step()
+        if grid_update_due(config, epoch):  # the same frames on every rank
+            pick = torch.randperm(n, generator=torch.Generator().manual_seed(config.seed + epoch))
+            updated = update_kan_grids(model, x_all[pick[:256].to(device)], optimizer)
+            grid_updates += 1
+            log(f"epoch {epoch}: moved the grids of {updated} KAN layers to the data")
 
         t1 = time.perf_counter()
         # Each rank predicts its share of the validation frames; all ranks get them all.
@@ -503,6 +517,9 @@ def _train(
         "epochs": config.epochs,
         "epochs_done": history[-1]["epoch"],
         "stopped_early_by_time_budget": bool(stopped_early),
+        "max_train_minutes": config.max_train_minutes,
+        "model": config.model,
+        "grid_updates_this_process": grid_updates,
         "best_epoch": best_epoch,
         "best_val_mpjpe": best_val,
         "final_val_mpjpe": history[-1]["val_mpjpe"],

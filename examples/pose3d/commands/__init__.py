@@ -4,4 +4,4 @@ Each module defines ``HELP`` (a one-line summary), ``add_arguments(parser)`` and
 ``main(args) -> int``.
 """
 
-COMMANDS = ("prepare", "train", "evaluate", "infer", "visualize")
+COMMANDS = ("prepare", "train", "evaluate", "infer", "visualize", "compare", "ablate")

@@ -1,0 +1,48 @@
+"""``ablate``: PoseKAN along one axis of the paper's ablations, over seeds."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from examples.pose3d.commands.compare import add_study_arguments, seeds_of
+from examples.pose3d.config import overrides_from_args
+from examples.pose3d.device import resolve_device
+
+HELP = (
+    "Train and evaluate PoseKAN along one ablation axis over seeds: results.json, "
+    "summary.md and a line plot with error bars."
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from examples.pose3d.study import ABLATION_AXES
+
+    parser.add_argument("--axis", required=True, choices=sorted(ABLATION_AXES))
+    add_study_arguments(parser, "outputs/ablate")
+
+
+def main(args: argparse.Namespace) -> int:
+    from examples.pose3d import study
+
+    budget = "ablate-quick" if args.quick else "ablate"
+    out = Path(args.out) / args.axis
+    overrides = overrides_from_args(args)
+    meta = {
+        "command": "python -m examples.pose3d " + shlex.join(sys.argv[1:]),
+        "study": "ablate",
+        "axis": args.axis,
+        "budget": {"name": budget, **study.BUDGETS[budget], "overrides": overrides},
+    }
+    seeds = seeds_of(args)
+    study.ablation_specs(args.axis, seeds[0], budget, overrides, out)  # check first
+    records = study.run_study(
+        lambda seed: study.ablation_specs(args.axis, seed, budget, overrides, out),
+        seeds, out, meta, device=resolve_device(args.device),
+    )  # fmt: skip
+    report = study.finish_ablation(out, args.axis, records)
+    print(report.read_text())
+    print(f"wrote {out / 'results.json'}, {report} and {out / f'ablate_{args.axis}.png'}")
+    return 0

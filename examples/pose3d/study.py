@@ -1,0 +1,481 @@
+"""``compare`` and ``ablate``: train and evaluate many configurations with the same loop.
+
+Both only orchestrate: every run is one :func:`examples.pose3d.trainer.train` call into its
+own run folder (checkpoint selected on the validation split), then one
+:func:`examples.pose3d.commands.evaluate.run_evaluation` of its ``best.pt`` on the test
+split. A run folder that already holds a finished run of the same config is reused, so an
+interrupted study continues where it stopped. Each study writes ``results.json`` (one
+record per configuration and seed), ``summary.md`` (tables, mean ± sd over seeds) and its
+plots into its output folder.
+
+Budgets are in epochs (the wall-clock valve is off), so a seed gives the same numbers on a
+loaded machine. Parameter counts and FLOPs are computed from the modules.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from examples.pose3d.config import Config, resolve_config
+from examples.pose3d.errors import InputError
+from examples.pose3d.fileio import atomic_write_json, atomic_write_text, read_json
+
+__all__ = [
+    "ABLATION_AXES",
+    "COMPARE_MODELS",
+    "RunSpec",
+    "ablation_specs",
+    "compare_specs",
+    "efficiency",
+    "flops_per_sample",
+    "run_study",
+]
+
+#: Models of ``compare``, in table order.
+COMPARE_MODELS = (
+    "posekan",
+    "posekan_official",
+    "posegcn",
+    "posegcn_wide",
+    "semgcn",
+    "modulated_gcn",
+    "martinez",
+    "mean_pose",
+)
+
+#: Budgets (config overrides on top of the ``quick`` preset; the valve is off in all).
+#: ``compare``: the main job's 20 epochs on all frames. ``ablate``: 8 epochs on every
+#: other frame, so an axis of up to 6 values x 3 seeds fits 30 minutes on 2 cores.
+#: ``--quick``: one seed and fewer epochs/frames, <= 10 minutes for all models.
+BUDGETS: dict[str, dict[str, Any]] = {
+    "compare": {"epochs": 20, "frame_stride": 1},
+    "compare-quick": {"epochs": 6, "frame_stride": 2},
+    "ablate": {"epochs": 8, "frame_stride": 2},
+    "ablate-quick": {"epochs": 3, "frame_stride": 4},
+}
+
+#: Ablation axes: name -> (config key shown on the x axis, values, overrides per value).
+ABLATION_AXES: dict[str, list[tuple[Any, dict[str, Any]]]] = {
+    "residual": [(v, {"initial_residual": v}) for v in (True, False)],
+    "s": [(v, {"s": v}) for v in (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)],
+    "grid_size": [(v, {"grid_size": v}) for v in (3, 5, 8, 10)],
+    "spline_order": [(v, {"spline_order": v}) for v in (1, 2, 3, 4)],
+    # The paper's F in {60, 120, 240} scaled by the quick preset's 32/240 ~ 1/8 -> x 2/15.
+    "hidden": [(v, {"hidden": v}) for v in (16, 32, 64)],
+    "variant": [("paper", {}), ("official", {"model": "posekan_official"})],
+    "grid_update": [("off", {}), ("on", {"grid_update_every": 1, "grid_update_until": -1})],
+    "grid_range": [(v, {"grid_range": v}) for v in (1.0, 2.0, 4.0)],
+}
+
+
+@dataclass
+class RunSpec:
+    """One configuration of a study: a label, its config and what to record with it."""
+
+    label: str
+    config: Config
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _base_config(budget: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    return {**BUDGETS[budget], "max_train_minutes": 0.0, "progress": False, **overrides}
+
+
+def compare_specs(
+    models: Sequence[str], seed: int, budget: str, overrides: dict[str, Any], out: Path
+) -> list[RunSpec]:
+    """The configurations of ``compare`` for one seed.
+
+    ``posekan`` is the quick preset's PoseKAN; ``posegcn`` has its width; ``posegcn_wide``,
+    ``semgcn``, ``modulated_gcn`` and ``martinez`` get the width whose parameter count is
+    closest to PoseKAN's (computed with :func:`examples.pose3d.model.width_for_params`).
+    """
+    from examples.pose3d.model import build_model, count_parameters, width_for_params
+    from examples.pose3d.skeleton import get_skeleton
+
+    unknown = sorted(set(models) - set(COMPARE_MODELS))
+    if unknown:
+        raise InputError(f"unknown models {unknown}; choose from {', '.join(COMPARE_MODELS)}")
+    base = _base_config(budget, overrides)
+    posekan = resolve_config("quick", overrides={**base, "model": "posekan"})
+    edge_index = get_skeleton(posekan.num_joints).edge_index()
+    state = torch.get_rng_state()
+    target = count_parameters(build_model(posekan, edge_index))
+    torch.set_rng_state(state)
+    specs = []
+    for name in models:
+        model = "posegcn" if name == "posegcn_wide" else name
+        config = resolve_config("quick", overrides={**base, "model": model})
+        extra: dict[str, Any] = {}
+        if name in ("posegcn_wide", "semgcn", "modulated_gcn", "martinez"):
+            width = width_for_params(config, edge_index, target)
+            config = replace(config, hidden=width)
+            extra["width_rule"] = f"hidden={width}: parameter count closest to posekan's {target}"
+        config = replace(
+            config, seed=seed, out_dir=str(out / "runs"), run_name=f"{name}-seed{seed}"
+        ).validate()
+        specs.append(RunSpec(name, config, extra))
+    return specs
+
+
+def ablation_specs(
+    axis: str, seed: int, budget: str, overrides: dict[str, Any], out: Path
+) -> list[RunSpec]:
+    """The configurations of ``ablate --axis`` for one seed (PoseKAN, quick preset)."""
+    if axis not in ABLATION_AXES:
+        raise InputError(f"unknown axis {axis!r}; choose from {', '.join(ABLATION_AXES)}")
+    base = _base_config(budget, overrides)
+    specs = []
+    for value, changes in ABLATION_AXES[axis]:
+        changes = dict(changes)
+        if changes.get("grid_update_until") == -1:  # grid updates in the first half
+            changes["grid_update_until"] = max(1, int(base.get("epochs", 20)) // 2)
+        config = resolve_config("quick", overrides={**base, **changes})
+        label = f"{axis}={value}"
+        config = replace(
+            config,
+            seed=seed,
+            out_dir=str(out / "runs"),
+            run_name=f"{axis}-{value}-seed{seed}".replace(".", "p"),
+        ).validate()
+        specs.append(RunSpec(label, config, {"axis": axis, "value": value}))
+    return specs
+
+
+# ------------------------------------------------------------------ measurements
+def flops_per_sample(model: torch.nn.Module, num_joints: int, batch: int = 64) -> float:
+    """Forward FLOPs per sample counted by ``torch.utils.flop_counter.FlopCounterMode``
+    (matrix products; elementwise work such as B-spline bases is not counted), in eval
+    mode without flip averaging."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    was = model.training
+    model.eval()
+    x = torch.zeros(batch, num_joints, 2)
+    try:
+        with torch.no_grad(), FlopCounterMode(display=False) as counter:
+            model(x)
+    finally:
+        model.train(was)
+    return counter.get_total_flops() / batch
+
+
+def efficiency(model: torch.nn.Module, num_joints: int) -> dict[str, float]:
+    """Inference latency at batch 1 (median ms of 30 calls) and throughput at batch 1024
+    (samples/s, best of 3), eval mode, no flip averaging, current thread count."""
+    was = model.training
+    model.eval()
+    gen = torch.Generator().manual_seed(0)
+    x1 = torch.rand(1, num_joints, 2, generator=gen) - 0.5
+    xb = torch.rand(1024, num_joints, 2, generator=gen) - 0.5
+    try:
+        with torch.no_grad():
+            for _ in range(3):
+                model(x1)
+            times = []
+            for _ in range(30):
+                t0 = time.perf_counter()
+                model(x1)
+                times.append(time.perf_counter() - t0)
+            model(xb)
+            best = math.inf
+            for _ in range(3):
+                t0 = time.perf_counter()
+                model(xb)
+                best = min(best, time.perf_counter() - t0)
+    finally:
+        model.train(was)
+    return {
+        "latency_ms_batch1": 1000.0 * statistics.median(times),
+        "throughput_batch1024": 1024 / best,
+    }
+
+
+def machine() -> dict[str, Any]:
+    import os
+
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+        "loadavg_1_5_15": [round(v, 2) for v in load],
+        "torch": torch.__version__,
+    }
+
+
+def _finished(run_dir: Path, config: Config) -> dict[str, Any] | None:
+    """The summary of a finished run of exactly ``config`` in ``run_dir``, else None."""
+    summary, saved = run_dir / "summary.json", run_dir / "config.json"
+    if not (summary.is_file() and saved.is_file() and (run_dir / "best.pt").is_file()):
+        return None
+    if read_json(saved, "run config") != config.to_dict():
+        raise InputError(
+            f"{run_dir} holds a run of another config; remove it or choose another --out"
+        )
+    s = read_json(summary, "run summary")
+    return s if s.get("epochs_done") == config.epochs else None
+
+
+def run_one(spec: RunSpec, log: Callable[[str], None], device: Any = None) -> dict[str, Any]:
+    """Train (or reuse) one run, evaluate its best checkpoint on the test split."""
+    from examples.pose3d.commands.evaluate import run_evaluation
+    from examples.pose3d.grids import out_of_grid_fraction
+    from examples.pose3d.model import count_parameters
+    from examples.pose3d.trainer import load_split, load_trained_model, train
+
+    config = spec.config
+    run_dir = Path(config.out_dir) / config.run_name
+    summary = _finished(run_dir, config)
+    reused = summary is not None
+    if summary is None:
+        t0 = time.perf_counter()
+        summary = train(config, log=log, device=device)
+        summary["wall_s_train_call"] = time.perf_counter() - t0
+    best = run_dir / "best.pt"
+    results, _ = run_evaluation(
+        best, config.dataset, config.test_split, config.data_root, config.flip_test,
+        config.eval_batch_size, device,
+    )  # fmt: skip
+    model, _, _ = load_trained_model(best)
+    record = {
+        "label": spec.label,
+        "model": config.model,
+        "variant": config.variant,
+        "seed": config.seed,
+        "hidden": None if config.model == "mean_pose" else config.hidden,
+        "params": count_parameters(model),
+        "flops": flops_per_sample(model, config.num_joints),
+        "epochs": summary["epochs_done"],
+        "best_epoch": summary["best_epoch"],
+        "best_val_mpjpe": summary["best_val_mpjpe"],
+        "train_seconds": summary["train_time_s_total"],
+        "train_samples_per_s": summary["mean_samples_per_s"],
+        "stopped_early_by_time_budget": summary["stopped_early_by_time_budget"],
+        "test_mpjpe": results["mpjpe"],
+        "test_pa_mpjpe": results["pa_mpjpe"],
+        "test_pck": results["pck"],
+        "test_auc": results["auc"],
+        "per_action": results["per_action"],
+        "test_frames": results["num_frames"],
+        "checkpoint": str(best),
+        "reused_run": reused,
+        **spec.extra,
+    }
+    record.update(efficiency(model, config.num_joints))
+    val = load_split(config, config.val_split)
+    sample = val.inputs[:: max(1, len(val) // 256)][:256]  # spread over the clips
+    frac = out_of_grid_fraction(model, torch.from_numpy(sample))
+    if frac is not None:
+        record["out_of_grid_fraction_val"] = frac
+    return record
+
+
+def run_study(
+    specs_for_seed: Callable[[int], list[RunSpec]],
+    seeds: Sequence[int],
+    out: Path,
+    meta: dict[str, Any],
+    log: Callable[[str], None] = print,
+    device: Any = None,
+) -> list[dict[str, Any]]:
+    """Run every spec of every seed, writing ``results.json`` after each run."""
+    out.mkdir(parents=True, exist_ok=True)
+    records: list[dict[str, Any]] = []
+    start = time.perf_counter()
+    info = {**meta, "seeds": list(seeds), "machine": machine(), "started": time.ctime()}
+    for seed in seeds:
+        for spec in specs_for_seed(seed):
+            t0 = time.perf_counter()
+            log(f"== {spec.label} seed {seed} -> {spec.config.out_dir}/{spec.config.run_name}")
+            record = run_one(spec, log, device)
+            record["wall_seconds"] = time.perf_counter() - t0
+            records.append(record)
+            log(
+                f"== {spec.label} seed {seed}: test MPJPE {record['test_mpjpe']:.1f} mm, "
+                f"PA-MPJPE {record['test_pa_mpjpe']:.1f} mm, {record['params']:,} params, "
+                f"{record['wall_seconds']:.0f} s"
+            )
+            info["wall_seconds"] = time.perf_counter() - start
+            info["machine_end"] = machine()
+            atomic_write_json(out / "results.json", {"meta": info, "records": records})
+    return records
+
+
+# ------------------------------------------------------------------ tables and plots
+def mean_sd(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (0 for a single value)."""
+    values = [float(v) for v in values]
+    sd = statistics.stdev(values) if len(values) > 1 else 0.0
+    return statistics.fmean(values), sd
+
+
+def _fmt(values: Sequence[float], digits: int = 1) -> str:
+    m, s = mean_sd(values)
+    return f"{m:.{digits}f}" if len(values) == 1 else f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+def group(records: Sequence[dict[str, Any]], key: str = "label") -> dict[Any, list[dict]]:
+    out: dict[Any, list[dict]] = {}
+    for r in records:
+        out.setdefault(r[key], []).append(r)
+    return out
+
+
+def accuracy_table(records: Sequence[dict[str, Any]]) -> str:
+    """The paper's Tables 1-2 layout: one row per model, MPJPE per action and average
+    (then PA-MPJPE), mean ± sd over seeds, the lowest mean in bold."""
+    groups = group(records)
+    actions = sorted({a for r in records for a in r["per_action"]})
+    lines = []
+    for metric, title in (("mpjpe", "MPJPE (Protocol #1, mm)"), ("pa_mpjpe", "PA-MPJPE (#2, mm)")):
+        cols = [*actions, "Avg."]
+        cells: dict[str, list[list[float]]] = {}
+        for label, rs in groups.items():
+            cells[label] = [[r["per_action"][a][metric] for r in rs] for a in actions]
+            cells[label].append([r[f"test_{metric}"] for r in rs])
+        best = [min(mean_sd(cells[lab][i])[0] for lab in cells) for i in range(len(cols))]
+        lines += [f"**{title}**, test split", "", "| model | seeds | " + " | ".join(cols) + " |"]
+        lines.append("|---|---|" + "---|" * len(cols))
+        for label, rows in cells.items():
+            parts = []
+            for i, vals in enumerate(rows):
+                text = _fmt(vals)
+                parts.append(f"**{text}**" if mean_sd(vals)[0] == best[i] else text)
+            lines.append(f"| {label} | {len(rows[0])} | " + " | ".join(parts) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def efficiency_table(records: Sequence[dict[str, Any]]) -> str:
+    lines = [
+        "| model | hidden | parameters | FLOPs/sample | epochs | train time (s) | "
+        "train samples/s | latency batch 1 (ms) | throughput batch 1024 (samples/s) | "
+        "best val MPJPE (mm) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for label, rs in group(records).items():
+        r0 = rs[0]
+        lines.append(
+            f"| {label} | {r0['hidden'] or '—'} | {r0['params']:,} | {r0['flops']:,.0f} | "
+            f"{r0['epochs']} | {_fmt([r['train_seconds'] for r in rs], 0)} | "
+            f"{_fmt([r['train_samples_per_s'] for r in rs], 0)} | "
+            f"{_fmt([r['latency_ms_batch1'] for r in rs], 2)} | "
+            f"{_fmt([r['throughput_batch1024'] for r in rs], 0)} | "
+            f"{_fmt([r['best_val_mpjpe'] for r in rs])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def ablation_table(records: Sequence[dict[str, Any]]) -> str:
+    lines = [
+        "| value | seeds | parameters | test MPJPE (mm) | test PA-MPJPE (mm) | best val MPJPE "
+        "(mm) | KAN inputs outside the grid (val) | train time (s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for _, rs in group(records).items():
+        oog = [r["out_of_grid_fraction_val"] for r in rs if "out_of_grid_fraction_val" in r]
+        oog_text = f"{100 * statistics.fmean(oog):.1f} %" if oog else "—"
+        lines.append(
+            f"| {rs[0]['value']} | {len(rs)} | {rs[0]['params']:,} | "
+            f"{_fmt([r['test_mpjpe'] for r in rs])} | {_fmt([r['test_pa_mpjpe'] for r in rs])}"
+            f" | {_fmt([r['best_val_mpjpe'] for r in rs])} | {oog_text} | "
+            f"{_fmt([r['train_seconds'] for r in rs], 0)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def scatter_plot(records: Sequence[dict[str, Any]], path: Path) -> Path:
+    """Parameters (log) vs test MPJPE, error bars = sd over seeds."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for label, rs in group(records).items():
+        m, s = mean_sd([r["test_mpjpe"] for r in rs])
+        ax.errorbar(rs[0]["params"], m, yerr=s, fmt="o", capsize=4, label=label)
+        ax.annotate(label, (rs[0]["params"], m), textcoords="offset points", xytext=(5, 4),
+                    fontsize=8)  # fmt: skip
+    ax.set_xscale("log")
+    ax.set_xlabel("parameters")
+    ax.set_ylabel("test MPJPE (mm), mean ± sd over seeds")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def ablation_plot(records: Sequence[dict[str, Any]], axis: str, path: Path) -> Path:
+    """Test MPJPE and PA-MPJPE against the axis' values, error bars = sd over seeds."""
+    plt = _plt()
+    groups = group(records)
+    values = [rs[0]["value"] for rs in groups.values()]
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    xs = values if numeric else list(range(len(values)))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for metric, name in (("test_mpjpe", "MPJPE"), ("test_pa_mpjpe", "PA-MPJPE")):
+        stats = [mean_sd([r[metric] for r in rs]) for rs in groups.values()]
+        ax.errorbar(xs, [m for m, _ in stats], yerr=[s for _, s in stats], marker="o",
+                    capsize=4, label=name)  # fmt: skip
+    if not numeric:
+        ax.set_xticks(xs, [str(v) for v in values])
+    ax.set_xlabel(axis)
+    ax.set_ylabel("test error (mm), mean ± sd over seeds")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_report(out: Path, title: str, meta: dict[str, Any], body: str) -> Path:
+    head = [
+        f"# {title}",
+        "",
+        f"Command: `{meta.get('command', '')}`  ",
+        f"Seeds: {meta.get('seeds')}; budget: {meta.get('budget')}; wall time "
+        f"{meta.get('wall_seconds', float('nan')):.0f} s; machine: "
+        f"{meta.get('machine', {}).get('cpus')} CPUs, torch threads "
+        f"{meta.get('machine', {}).get('torch_threads')}, load average at start "
+        f"{meta.get('machine', {}).get('loadavg_1_5_15')}, at end "
+        f"{meta.get('machine_end', {}).get('loadavg_1_5_15')}.",
+        "",
+    ]
+    return atomic_write_text(out / "summary.md", "\n".join(head) + body)
+
+
+def finish_compare(out: Path, records: list[dict[str, Any]]) -> Path:
+    meta = read_json(out / "results.json", "results")["meta"]
+    body = (
+        "## Accuracy\n\n" + accuracy_table(records) + "\n## Efficiency\n\n"
+        + efficiency_table(records) + "\n![size vs accuracy](compare_scatter.png)\n"
+    )  # fmt: skip
+    scatter_plot(records, out / "compare_scatter.png")
+    return write_report(out, "compare", meta, body)
+
+
+def finish_ablation(out: Path, axis: str, records: list[dict[str, Any]]) -> Path:
+    meta = read_json(out / "results.json", "results")["meta"]
+    ablation_plot(records, axis, out / f"ablate_{axis}.png")
+    body = f"## Axis `{axis}`\n\n" + ablation_table(records) + f"\n![{axis}](ablate_{axis}.png)\n"
+    return write_report(out, f"ablate {axis}", meta, body)
