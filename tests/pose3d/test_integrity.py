@@ -186,6 +186,15 @@ def test_hostile_config_is_refused_fast(run, tmp_path, config, message):
     assert time.perf_counter() - start < 0.5
 
 
+def test_hostile_last_pt_is_refused_fast_on_resume(run, tmp_path):
+    (tmp_path / "run").mkdir()
+    _resaved(run, tmp_path / "run" / "last.pt", num_blocks=64, layers_per_block=64, hidden=2048)
+    start = time.perf_counter()
+    with pytest.raises(CheckpointError, match="does not match the tensors"):
+        train(_config(tmp_path, epochs=2), data=SMALL, resume=tmp_path / "run", log=print)
+    assert time.perf_counter() - start < 0.5
+
+
 def test_checkpoint_of_the_real_structure_still_loads(run):
     model, config, _ = load_trained_model(run)
     assert config.hidden == 8 and model.num_blocks == 1
