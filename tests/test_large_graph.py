@@ -140,3 +140,27 @@ def test_torchrun_two_gloo_processes_match_one(tmp_path):
         assert two[name]["world_size"] == 2 and one[name]["world_size"] == 1
         assert two[name]["final_loss"] == pytest.approx(one[name]["final_loss"], rel=1e-4)
         assert two[name]["test_accuracy"] == pytest.approx(one[name]["test_accuracy"], abs=0.01)
+
+
+def test_bf16_autocast(small_graph, tmp_path):
+    """--autocast bf16: the graph models compute in bfloat16 and train (GCN via edge lists)."""
+    data = small_graph
+    for name in ("graphkan", "gcn"):
+        model = build_model(name, data.num_features, 16, 8)
+        edge_index, weight = normalized_adjacency(data.edge_index, data.num_nodes,
+                                                  self_loops=model.needs_self_loops)
+        graph = to_model_graph(model, edge_index, weight, data.num_nodes, autocast="bf16")
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = model(data.x, *graph)
+        if name == "graphkan":  # (GCNConv adds its float32 bias after the bf16 product)
+            assert out.dtype == torch.bfloat16
+        out.float().sum().backward()
+        assert all(p.grad is not None and p.grad.dtype == torch.float32
+                   for p in model.parameters())
+    out = tmp_path / "bf16.json"
+    assert main(["--num-nodes", "300", "--avg-degree", "4", "--epochs", "2", "--hidden", "8",
+                 "--models", "graphkan,gcn,sgconv", "--match", "width", "--autocast", "bf16",
+                 "--threads", "1", "--quiet", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["config"]["autocast"] == "bf16"
+    assert all(0 <= r["test_accuracy"] <= 1 for r in result["models"].values())

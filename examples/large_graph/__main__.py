@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"graph: {data.num_nodes} nodes, {data.num_edges} directed edges, "
                   f"{data.num_features} features, {int(data.y.max()) + 1} classes "
                   f"(generated in {generated:.1f} s)", flush=True)
-        inputs = GraphInputs(data, device)
+        inputs = GraphInputs(data, device, args.autocast)
         cfg = TrainConfig(hidden=args.hidden, num_layers=args.num_layers, epochs=args.epochs,
                           lr=args.lr, weight_decay=args.weight_decay, s=args.s,
                           grid_size=args.grid_size, batch_size=args.batch_size,

@@ -109,9 +109,13 @@ class MLPNet(nn.Module):
 
 
 def to_model_graph(model: nn.Module, edge_index: Tensor, edge_weight: Tensor | None,
-                   num_nodes: int) -> tuple[Tensor, Tensor | None]:
-    """The graph in the form ``model`` takes: the edge list, or a CSR ``adj_t``."""
-    if getattr(model, "graph_format", "edges") == "edges":
+                   num_nodes: int, autocast: str = "none") -> tuple[Tensor, Tensor | None]:
+    """The graph in the form ``model`` takes: the edge list, or a CSR ``adj_t``.
+
+    Under bfloat16 autocast GCN takes the edge list: torch has no bfloat16 CSR product on
+    the CPU, while PyG's gather/scatter message passing runs in bfloat16.
+    """
+    if getattr(model, "graph_format", "edges") == "edges" or autocast != "none":
         return edge_index, edge_weight
     # adj_t[i, j] carries j's message to i: rows are targets (edge_index[1]).
     with warnings.catch_warnings():  # torch's "CSR is in beta" and invariant-check notices

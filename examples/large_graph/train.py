@@ -122,9 +122,10 @@ class TrainConfig:
 class GraphInputs:
     """The graph in each model's form, normalised on the whole graph, built once on demand."""
 
-    def __init__(self, data, device: torch.device) -> None:
+    def __init__(self, data, device: torch.device, autocast: str = "none") -> None:
         self.data = data
         self.device = device
+        self.autocast = autocast
         self._cache: dict[object, tuple[Tensor, Tensor | None]] = {}
         self.x = data.x.to(device)
         self.y = data.y.to(device)
@@ -144,10 +145,10 @@ class GraphInputs:
             else:
                 ei, w = normalized_adjacency(edge_index, self.data.num_nodes, self_loops=loops)
                 self._cache[loops] = (ei.to(self.device), w.to(self.device))
-        key = (loops, getattr(model, "graph_format", "edges"))
+        key = (loops, getattr(model, "graph_format", "edges"), self.autocast)
         if key not in self._cache:
             ei, w = self._cache[loops]
-            self._cache[key] = to_model_graph(model, ei, w, self.data.num_nodes)
+            self._cache[key] = to_model_graph(model, ei, w, self.data.num_nodes, self.autocast)
         return self._cache[key]
 
     def nbytes(self) -> int:
@@ -160,7 +161,8 @@ class GraphInputs:
                     tensors += [t.crow_indices(), t.col_indices(), t.values()]
                 else:
                     tensors.append(t)
-        return sum(t.numel() * t.element_size() for t in tensors)
+        unique = {(t.data_ptr(), t.numel()): t for t in tensors}  # shared tensors once
+        return sum(t.numel() * t.element_size() for t in unique.values())
 
 
 def model_variants(names: list[str], match: str, in_channels: int, hidden: int,
@@ -309,7 +311,7 @@ def run_model(label: str, name: str, width: int, inputs: GraphInputs, cfg: Train
                     nodes, sub_index = nodes.to(device), sub_index.to(device)
                     sub_weight = None if sub_weight is None else sub_weight.to(device)
                     sub_index, sub_weight = to_model_graph(base_model, sub_index, sub_weight,
-                                                           nodes.numel())
+                                                           nodes.numel(), cfg.autocast)
                     optimizer.zero_grad(set_to_none=True)
                     with _autocast(device, cfg.autocast):
                         out = model(inputs.x[nodes], sub_index, sub_weight)[targets]
