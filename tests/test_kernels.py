@@ -71,6 +71,11 @@ CASES = [
     (11, 5, 1, True),
     (10, 4, 3, False),
     (9, 6, 4, False),
+    (17, 5, 1, False),
+    (3, 8, 2, False),
+    (21, 10, 3, False),
+    (5, 40, 3, False),  # more knots than the vector path holds: the scalar scheme
+    (6, 7, 0, False),
 ]
 
 
@@ -130,6 +135,31 @@ def test_uniform_fast_path_equals_scipy(rows, in_features, grid_size, seed, orde
         for i in range(t.size - order - 1):
             spline = BSpline.basis_element(t[i : i + order + 2], extrapolate=False)(xs[:, p])
             np.testing.assert_allclose(planes[:, 1 + i, p], np.nan_to_num(spline), atol=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    rows=st.integers(1, 5),
+    in_features=st.integers(1, 33),
+    grid_size=st.integers(1, 12),
+    order=st.integers(1, 4),
+    seed=st.integers(0, 2**16),
+)
+def test_knot_vector_path_equals_scipy(rows, in_features, grid_size, order, seed):
+    """float64 block on random non-uniform grids (the knot-vector path) against scipy."""
+    generator = torch.Generator().manual_seed(seed)
+    grid = make_grid(in_features, grid_size, order, (-2.0, 3.0), dtype=torch.float64)
+    grid = grid + 0.2 * torch.rand(grid.shape, generator=generator, dtype=torch.float64)
+    grid = grid.sort(dim=1).values
+    x = awkward_inputs(rows, in_features, grid, generator)
+    block = kernel_features(x, grid, order, False, False, False)
+    planes = block.view(rows, -1, in_features).numpy()
+    xs = x.numpy()
+    for p in range(in_features):
+        t = grid[p].numpy()
+        for i in range(t.size - order - 1):
+            spline = BSpline.basis_element(t[i : i + order + 2], extrapolate=False)(xs[:, p])
+            np.testing.assert_allclose(planes[:, i, p], np.nan_to_num(spline), atol=1e-12)
 
 
 def test_non_finite_inputs_in_full_and_partial_groups():
@@ -236,25 +266,29 @@ def isa(request):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("in_features", [8, 21, 40])
-@pytest.mark.parametrize("order", [2, 3, 4])
-def test_every_vector_variant_matches_the_torch_path(isa, in_features, dtype, order):
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
+@pytest.mark.parametrize("uniform", [True, False])
+def test_every_vector_variant_matches_the_torch_path(isa, in_features, dtype, order, uniform):
     generator = torch.Generator().manual_seed(in_features)
     grid = make_grid(in_features, 5, order, (-1.0, 1.0), dtype=dtype)
+    if not uniform:  # the knot-vector path
+        grid = grid + 0.05 * torch.rand(grid.shape, generator=generator, dtype=dtype)
+        grid = grid.sort(dim=1).values
     width = 5 + order + 1  # the SiLU plane and G + k bases
     x = awkward_inputs(9, in_features, grid, generator)
     x[3, 5] = float("nan")
     eps = 1e-12 if dtype == torch.float64 else 2e-6
     for clamp in (False, True):
-        args = (x, grid, order, True, True, clamp)
+        args = (x, grid, order, uniform, True, clamp)
         block = kernel_features(*args)
         expected = _kan_function.features(*args)
         nan = torch.isnan(x).repeat(1, width)
         torch.testing.assert_close(block[~nan], expected[~nan], atol=eps, rtol=0)
         grad = torch.randn(block.shape, generator=generator, dtype=dtype)
         grad_x, written = kernel_grad_x(
-            x, grid, grad.clone(), order, True, True, clamp, write_block=True
+            x, grid, grad.clone(), order, uniform, True, clamp, write_block=True
         )
-        expected_grad_x = _kan_function.features_grad_x(x, grid, grad, order, True, True, clamp)
+        expected_grad_x = _kan_function.features_grad_x(x, grid, grad, order, uniform, True, clamp)
         finite = ~torch.isnan(x)
         scale = expected_grad_x[finite].abs().max().item()
         torch.testing.assert_close(

@@ -295,6 +295,118 @@ inline __attribute__((always_inline)) Vec<T, L> uniform_chunk(
   return xv - xv;  // zero, or NaN where x is NaN or infinite
 }
 
+// General grids (after update_grid, say): every B-spline of 16 neighbouring inputs by
+// the full Cox-de Boor recursion on vectors, level by level, from the knots stored
+// transposed (knot i of every input is contiguous) and the reciprocal knot differences
+// of each level, computed once per call. The recursion costs about k (G + k) fused
+// multiply-adds per input, a few per cent of the matrix product that follows. The
+// intervals are half-open [t_i, t_{i+1}) except the last, which is closed, as in the
+// local scheme (graphkan/functional/bspline.py).
+constexpr int64_t kMaxVectorKnots = 40;  // grids with more knots take the scalar scheme
+
+template <typename T>
+struct KnotGrid {
+  std::vector<T> knots, inv_left, inv_right, lo, hi;
+  int64_t in, padded, m;
+  int k;
+  KnotGrid(const T* grid, int64_t in_, int64_t m_, int k_)
+      : in(in_), padded((in_ + kMaxLanes - 1) / kMaxLanes * kMaxLanes), m(m_), k(k_) {
+    // Padding lanes get the knots 0, 1, 2, ...: finite differences, results unused.
+    knots.resize(m * padded);
+    for (int64_t i = 0; i < m; ++i)
+      for (int64_t p = 0; p < padded; ++p) knots[i * padded + p] = p < in ? grid[p * m + i] : T(i);
+    inv_left.assign((k + 1) * (m - 1) * padded, T(0));
+    inv_right.assign((k + 1) * (m - 1) * padded, T(0));
+    for (int level = 1; level <= k; ++level)
+      for (int64_t i = 0; i + level + 1 < m; ++i)
+        for (int64_t p = 0; p < padded; ++p) {
+          const int64_t at = (level * (m - 1) + i) * padded + p;
+          inv_left[at] = T(1) / (knot(i + level, p) - knot(i, p));
+          inv_right[at] = T(1) / (knot(i + level + 1, p) - knot(i + 1, p));
+        }
+    lo.resize(padded);
+    hi.resize(padded);
+    for (int64_t p = 0; p < padded; ++p) {
+      lo[p] = knot(k, p);  // the grid range, where clamping stops
+      hi[p] = knot(m - k - 1, p);
+    }
+  }
+  T knot(int64_t i, int64_t p) const { return knots[i * padded + p]; }
+  const T* level_left(int level, int64_t i) const {
+    return &inv_left[(level * (m - 1) + i) * padded];
+  }
+  const T* level_right(int level, int64_t i) const {
+    return &inv_right[(level * (m - 1) + i) * padded];
+  }
+};
+
+template <typename T, int L, bool kGrad, bool kFull>
+inline __attribute__((always_inline)) Vec<T, L> knot_chunk(
+    const KnotGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+    int64_t p, int count, int64_t n, bool clamp, bool write_block) {
+  typedef Vec<T, L> V;
+  const int64_t in = g.in, m = g.m, stride = g.padded;
+  const int k = g.k;
+  auto get = [&](const T* src) __attribute__((always_inline)) {
+    if (kFull) return load<T, L>(src);
+    V v = {};
+    for (int l = 0; l < L; ++l)
+      if (l < count) v[l] = src[l];
+    return v;
+  };
+  auto put = [&](T* dst, V v) __attribute__((always_inline)) {
+    if (kFull) {
+      store<T, L>(dst, v);
+    } else {
+      for (int l = 0; l < L; ++l)
+        if (l < count) dst[l] = v[l];
+    }
+  };
+  auto knot = [&](int64_t i) __attribute__((always_inline)) {
+    return load<T, L>(&g.knots[i * stride + p]);
+  };
+  const V xv = get(x + p), lo = load<T, L>(&g.lo[p]), hi = load<T, L>(&g.hi[p]);
+  const V xc = clamp ? vmin<T, L>(vmax<T, L>(xv, lo), hi) : xv;
+  const V one = V{} + T(1), zero = {};
+  V b[kMaxVectorKnots], lower[kMaxVectorKnots];
+  // Order 0: the indicator of each interval (NaN fails every comparison: all zero).
+  V left = knot(0);
+  for (int64_t i = 0; i + 1 < m; ++i) {
+    const V right = knot(i + 1);
+    auto inside = (xc >= left) & (xc < right);
+    if (i + 2 == m) inside = (xc >= left) & (xc <= right);  // the last interval is closed
+    b[i] = inside ? one : zero;
+    left = right;
+  }
+  for (int level = 1; level <= k; ++level) {
+    if (kGrad && level == k)
+      for (int64_t i = 0; i + level < m; ++i) lower[i] = b[i];
+    for (int64_t i = 0; i + level + 1 < m; ++i) {
+      const V to_left = (xc - knot(i)) * load<T, L>(g.level_left(level, i) + p);
+      const V to_right = (knot(i + level + 1) - xc) * load<T, L>(g.level_right(level, i) + p);
+      b[i] = to_left * b[i] + to_right * b[i + 1];
+    }
+  }
+  const int64_t offset = gate != nullptr ? 1 : 0;
+  V acc = {};
+  for (int64_t i = 0; i < n; ++i) {
+    if (kGrad) {  // B'_{i,k} = k (B_{i,k-1} / (t_{i+k} - t_i) - B_{i+1,k-1} / (t_{i+k+1} - t_{i+1}))
+      const V slope = T(k) * (lower[i] * load<T, L>(g.level_left(k, i) + p) -
+                              lower[i + 1] * load<T, L>(g.level_right(k, i) + p));
+      acc += get(grad + (offset + i) * in + p) * slope;
+    }
+    if (write_block) put(block + (offset + i) * in + p, b[i]);
+  }
+  if (kGrad && clamp) acc = (xv < lo) | (xv > hi) ? V{} : acc;  // d clamp / dx = 0 there
+  if (gate != nullptr) {
+    const V s = get(gate + p);
+    if (kGrad) acc += get(grad + p) * (s * (T(1) + xv * (T(1) - s)));
+    if (write_block) put(block + p, xv * s);
+  }
+  if (kGrad) put(grad_x + p, acc);
+  return xv - xv;  // zero, or NaN where x is NaN or infinite
+}
+
 // Rows of fewer inputs than a vector has lanes (an input layer of 2 or 3 coordinates):
 // input by input, with the four non-zero cubics of each from their span, so that no lane
 // work is wasted. Same values as the vector path up to rounding.
@@ -346,10 +458,35 @@ void cubic_rows_narrow(const UniformGrid<T>& g, const T* x, const T* gate, T* bl
 
 // Rows [begin, end): the block (kGrad false) or the input gradient, optionally writing the
 // block over the gradient it has just read (the backward pass needs both, in that order).
-template <typename T, int L, int K, bool kGrad>
-inline __attribute__((always_inline)) void uniform_rows(
-    const UniformGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
-    int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
+// The two vector schemes as policies of one row loop: Chunk::run computes L inputs.
+template <typename T, int L, int K>
+struct UniformChunk {
+  typedef UniformGrid<T> Grid;
+  template <bool kGrad, bool kFull>
+  static inline __attribute__((always_inline)) Vec<T, L> run(
+      const Grid& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x, int64_t p,
+      int count, int64_t n, bool clamp, bool write_block) {
+    return uniform_chunk<T, L, K, kGrad, kFull>(g, x, gate, block, grad, grad_x, p, count, n,
+                                                clamp, write_block);
+  }
+};
+
+template <typename T, int L, int K>
+struct KnotChunk {
+  typedef KnotGrid<T> Grid;
+  template <bool kGrad, bool kFull>
+  static inline __attribute__((always_inline)) Vec<T, L> run(
+      const Grid& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x, int64_t p,
+      int count, int64_t n, bool clamp, bool write_block) {
+    return knot_chunk<T, L, kGrad, kFull>(g, x, gate, block, grad, grad_x, p, count, n, clamp,
+                                          write_block);
+  }
+};
+
+template <typename T, int L, bool kGrad, typename Chunk>
+inline __attribute__((always_inline)) void chunk_rows(
+    const typename Chunk::Grid& g, const T* x, const T* gate, T* block, const T* grad,
+    T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
   const int64_t in = g.in, width = n + (gate != nullptr ? 1 : 0);
   const int64_t offset = gate != nullptr ? 1 : 0;
   for (int64_t r = begin; r < end; ++r) {
@@ -361,11 +498,11 @@ inline __attribute__((always_inline)) void uniform_rows(
     int64_t p = 0;
     Vec<T, L> special = {};
     for (; p + L <= in; p += L)
-      special += uniform_chunk<T, L, K, kGrad, true>(g, xr, gr, br, dr, out, p, L, n, clamp,
-                                                     write_block);
+      special += Chunk::template run<kGrad, true>(g, xr, gr, br, dr, out, p, L, n, clamp,
+                                                  write_block);
     if (p < in)
-      special += uniform_chunk<T, L, K, kGrad, false>(
-          g, xr, gr, br, dr, out, p, static_cast<int>(in - p), n, clamp, write_block);
+      special += Chunk::template run<kGrad, false>(g, xr, gr, br, dr, out, p,
+                                                   static_cast<int>(in - p), n, clamp, write_block);
     // NaN inputs: their spline features (and input gradients) are NaN, not zero. The sum
     // of x - x over the row is NaN only if some x is NaN or infinite, which keeps the
     // check off the fast path.
@@ -385,30 +522,33 @@ inline __attribute__((always_inline)) void uniform_rows(
 // The row loops compiled three times: for AVX-512 and for AVX2 + FMA (picked at run time
 // when the CPU has them) and for the compiler's baseline ISA, so one build serves every
 // machine. Vectors hold 64 bytes with AVX-512, else 32.
-template <typename T, int K, bool kGrad>
-__attribute__((noinline)) void uniform_rows_baseline(
-    const UniformGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
-    int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
-  uniform_rows<T, 16 / sizeof(T), K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
-                                              clamp, write_block);
+template <template <typename, int, int> class Chunk, typename T, int K, bool kGrad>
+__attribute__((noinline)) void rows_baseline(
+    const typename Chunk<T, 16 / sizeof(T), K>::Grid& g, const T* x, const T* gate, T* block,
+    const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp,
+    bool write_block) {
+  chunk_rows<T, 16 / sizeof(T), kGrad, Chunk<T, 16 / sizeof(T), K>>(
+      g, x, gate, block, grad, grad_x, begin, end, n, clamp, write_block);
 }
 
 #if defined(__x86_64__) && defined(__GNUC__)
 #define GRAPHKAN_X86 1
-template <typename T, int K, bool kGrad>
-__attribute__((target("avx2,fma"), noinline)) void uniform_rows_avx2(
-    const UniformGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
-    int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
-  uniform_rows<T, 32 / sizeof(T), K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
-                                              clamp, write_block);
+template <template <typename, int, int> class Chunk, typename T, int K, bool kGrad>
+__attribute__((target("avx2,fma"), noinline)) void rows_avx2(
+    const typename Chunk<T, 32 / sizeof(T), K>::Grid& g, const T* x, const T* gate, T* block,
+    const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp,
+    bool write_block) {
+  chunk_rows<T, 32 / sizeof(T), kGrad, Chunk<T, 32 / sizeof(T), K>>(
+      g, x, gate, block, grad, grad_x, begin, end, n, clamp, write_block);
 }
 
-template <typename T, int K, bool kGrad>
-__attribute__((target("avx512f,avx512vl,avx512dq,avx2,fma"), noinline)) void uniform_rows_avx512(
-    const UniformGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
-    int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
-  uniform_rows<T, 64 / sizeof(T), K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
-                                              clamp, write_block);
+template <template <typename, int, int> class Chunk, typename T, int K, bool kGrad>
+__attribute__((target("avx512f,avx512vl,avx512dq,avx2,fma"), noinline)) void rows_avx512(
+    const typename Chunk<T, 64 / sizeof(T), K>::Grid& g, const T* x, const T* gate, T* block,
+    const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp,
+    bool write_block) {
+  chunk_rows<T, 64 / sizeof(T), kGrad, Chunk<T, 64 / sizeof(T), K>>(
+      g, x, gate, block, grad, grad_x, begin, end, n, clamp, write_block);
 }
 
 int supported_isa() {  // 2: AVX-512, 1: AVX2 + FMA, 0: baseline
@@ -431,6 +571,23 @@ int isa_level() {
   return level >= 0 ? level : supported_isa();
 }
 
+// The best vector variant of the CPU (or the one set_isa chose) for a policy.
+template <template <typename, int, int> class Chunk, typename T, int K, bool kGrad, typename Grid>
+void vector_rows(const Grid& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+                 int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
+#ifdef GRAPHKAN_X86
+  const int level = isa_level();
+  if (level == 2)
+    return rows_avx512<Chunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                           write_block);
+  if (level == 1)
+    return rows_avx2<Chunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                         write_block);
+#endif
+  rows_baseline<Chunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                    write_block);
+}
+
 template <typename T, int K, bool kGrad>
 void uniform_dispatch_order(const UniformGrid<T>& g, const T* x, const T* gate, T* block,
                             const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n,
@@ -438,22 +595,16 @@ void uniform_dispatch_order(const UniformGrid<T>& g, const T* x, const T* gate, 
   if (K == 3 && g.in < 8)
     return cubic_rows_narrow<T, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
                                        write_block);
-#ifdef GRAPHKAN_X86
-  const int level = isa_level();
-  if (level == 2)
-    return uniform_rows_avx512<T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
-                                            clamp, write_block);
-  if (level == 1)
-    return uniform_rows_avx2<T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
-                                          write_block);
-#endif
-  uniform_rows_baseline<T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
-                                     write_block);
+  vector_rows<UniformChunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                         write_block);
 }
 
 // Orders with a vector path on uniform grids: 2 to 4 (order 1's derivative jumps at the
 // knots, where the span must come from the stored knots: the general scheme does that).
 inline bool has_uniform_path(bool uniform, int k) { return uniform && k >= 2 && k <= 4; }
+
+// Every other grid of order >= 1 with few enough knots takes the knot-vector path.
+inline bool has_knot_path(int64_t m, int k) { return k >= 1 && m <= kMaxVectorKnots; }
 
 template <typename T, bool kGrad>
 void uniform_dispatch(const UniformGrid<T>& g, int k, const T* x, const T* gate, T* block,
@@ -552,6 +703,14 @@ void features_impl(const T* x, const T* grid, const T* gate, T* out, int64_t row
     });
     return;
   }
+  if (has_knot_path(m, k)) {
+    const KnotGrid<T> g(grid, in, m, k);
+    at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
+      vector_rows<KnotChunk, T, 0, false>(g, x, gate, out, nullptr, nullptr, begin, end, n, clamp,
+                                          true);
+    });
+    return;
+  }
   at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
     generic_features<T>(x, grid, gate, out, begin, end, in, m, k, uniform, clamp);
   });
@@ -566,6 +725,14 @@ void grad_x_impl(const T* x, const T* grid, T* grad, const T* gate, T* out, int6
     const UniformGrid<T> g(grid, in, m, k);
     at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
       uniform_dispatch<T, true>(g, k, x, gate, grad, grad, out, begin, end, n, clamp, write_block);
+    });
+    return;
+  }
+  if (has_knot_path(m, k)) {
+    const KnotGrid<T> g(grid, in, m, k);
+    at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
+      vector_rows<KnotChunk, T, 0, true>(g, x, gate, grad, grad, out, begin, end, n, clamp,
+                                         write_block);
     });
     return;
   }
