@@ -296,7 +296,7 @@ def expected_model_shapes(config: Any) -> dict[str, tuple[tuple[int, ...], torch
         shape = tuple(d5 + (d6 - d5) * (config.hidden - 5) for d5, d6 in grow)
         names = [key]
         if key.startswith("blocks.0."):
-            names = [f"blocks.{i}.{key[len('blocks.0.'):]}" for i in range(config.num_blocks)]
+            names = [f"blocks.{i}.{key[len('blocks.0.') :]}" for i in range(config.num_blocks)]
         if ".layers.0." in key:
             names = [
                 n.replace(".layers.0.", f".layers.{j}.")
