@@ -72,10 +72,12 @@ def atomic_write(path: str | Path, write: Callable[[io.BufferedWriter], Any]) ->
     """Create ``path`` atomically: ``write(fh)`` fills a temporary file that replaces it.
 
     On any error (a full disk included) the temporary file is removed and the previous
-    ``path``, if any, is left untouched.
+    ``path``, if any, is left untouched. Temporaries of dead processes in the folder are
+    removed first (:func:`remove_orphans`).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_orphans(path.parent)
     tmp = _temp_name(path)
     try:
         with open(tmp, "xb") as fh:
