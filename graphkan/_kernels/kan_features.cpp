@@ -156,16 +156,22 @@ struct VecOf {
 template <typename T, int L>
 using Vec = typename VecOf<T, L>::type;
 
+// Unaligned whole-vector loads and stores. (Not memcpy: inside the AVX-512 variant GCC
+// expanded a 64-byte memcpy as two 32-byte moves and a reload, a store-forwarding stall
+// on every load, which made the knot path five times slower than its AVX2 variant.)
+template <typename T, int L>
+struct UnalignedOf {
+  typedef T type __attribute__((vector_size(L * sizeof(T)), aligned(sizeof(T)), may_alias));
+};
+
 template <typename T, int L>
 inline __attribute__((always_inline)) Vec<T, L> load(const T* p) {
-  Vec<T, L> v;
-  __builtin_memcpy(&v, p, sizeof(v));
-  return v;
+  return *reinterpret_cast<const typename UnalignedOf<T, L>::type*>(p);
 }
 
 template <typename T, int L>
 inline __attribute__((always_inline)) void store(T* p, Vec<T, L> v) {
-  __builtin_memcpy(p, &v, sizeof(v));
+  *reinterpret_cast<typename UnalignedOf<T, L>::type*>(p) = v;
 }
 
 template <typename T, int L>
@@ -367,17 +373,17 @@ inline __attribute__((always_inline)) Vec<T, L> knot_chunk(
   };
   const V xv = get(x + p), lo = load<T, L>(&g.lo[p]), hi = load<T, L>(&g.hi[p]);
   const V xc = clamp ? vmin<T, L>(vmax<T, L>(xv, lo), hi) : xv;
-  const V one = V{} + T(1), zero = {};
   V b[kMaxVectorKnots], lower[kMaxVectorKnots];
   // Order 0: the indicator of each interval (NaN fails every comparison: all zero).
+  // (Selecting with the comparison masks, `mask ? one : zero`, made GCC's AVX-512 code
+  // five times slower than its AVX2 code; the masks are -1/0 integers, converted here.)
   V left = knot(0);
-  for (int64_t i = 0; i + 1 < m; ++i) {
+  for (int64_t i = 0; i + 2 < m; ++i) {
     const V right = knot(i + 1);
-    auto inside = (xc >= left) & (xc < right);
-    if (i + 2 == m) inside = (xc >= left) & (xc <= right);  // the last interval is closed
-    b[i] = inside ? one : zero;
+    b[i] = -__builtin_convertvector((xc >= left) & (xc < right), V);
     left = right;
   }
+  b[m - 2] = -__builtin_convertvector((xc >= left) & (xc <= knot(m - 1)), V);  // closed
   for (int level = 1; level <= k; ++level) {
     if (kGrad && level == k)
       for (int64_t i = 0; i + level < m; ++i) lower[i] = b[i];
@@ -462,6 +468,7 @@ void cubic_rows_narrow(const UniformGrid<T>& g, const T* x, const T* gate, T* bl
 template <typename T, int L, int K>
 struct UniformChunk {
   typedef UniformGrid<T> Grid;
+  static constexpr bool kUse512 = true;
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
       const Grid& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x, int64_t p,
@@ -474,6 +481,9 @@ struct UniformChunk {
 template <typename T, int L, int K>
 struct KnotChunk {
   typedef KnotGrid<T> Grid;
+  // GCC's 512-bit code of this recursion ran 5x slower than its 256-bit code on a Xeon
+  // (AVX-512); the 256-bit variant serves both.
+  static constexpr bool kUse512 = false;
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
       const Grid& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x, int64_t p,
@@ -577,9 +587,12 @@ void vector_rows(const Grid& g, const T* x, const T* gate, T* block, const T* gr
                  int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
 #ifdef GRAPHKAN_X86
   const int level = isa_level();
-  if (level == 2)
+  if (level == 2 && Chunk<T, 64 / sizeof(T), K>::kUse512)
     return rows_avx512<Chunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
                                            write_block);
+  if (level == 2)  // a CPU with AVX-512 also runs the AVX2 variant
+    return rows_avx2<Chunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+                                         write_block);
   if (level == 1)
     return rows_avx2<Chunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
                                          write_block);
