@@ -149,3 +149,16 @@ def test_bad_grids_and_inputs():
         bad = grid.clone()
         bad[0, 0] = float("nan")
         bspline_basis(torch.rand(3, 2), bad, 3)
+
+
+def test_extend_knots_continues_the_spacing():
+    from graphkan.functional import extend_knots
+
+    grid = make_grid(3, 5, 3, (-1.0, 1.0), dtype=torch.float64)
+    interior = grid[:, 3:-3]
+    torch.testing.assert_close(extend_knots(interior, 3), grid)
+    knots = torch.tensor([[0.0, 1.0, 3.0, 6.0]], dtype=torch.float64)
+    assert extend_knots(knots, 2).tolist() == [[-2.0, -1.0, 0.0, 1.0, 3.0, 6.0, 9.0, 12.0]]
+    steps = (torch.tensor([[0.5]], dtype=torch.float64), torch.tensor([[2.0]], dtype=torch.float64))
+    assert extend_knots(knots, 1, *steps).tolist() == [[-0.5, 0.0, 1.0, 3.0, 6.0, 8.0]]
+    assert extend_knots(knots, 0) is knots

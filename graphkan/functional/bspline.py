@@ -26,7 +26,13 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["make_grid", "bspline_basis", "bspline_basis_derivative", "check_grid"]
+__all__ = [
+    "make_grid",
+    "bspline_basis",
+    "bspline_basis_derivative",
+    "check_grid",
+    "extend_knots",
+]
 
 
 def make_grid(
@@ -110,18 +116,39 @@ def grid_problem(grid: Tensor, order: int, grid_size: int | None = None) -> str 
     return None
 
 
+def extend_knots(
+    knots: Tensor,
+    count: int,
+    left_step: Tensor | None = None,
+    right_step: Tensor | None = None,
+) -> Tensor:
+    """Extend every knot vector of ``knots`` (in_features, m) by ``count`` knots per side.
+
+    The new knots continue with the given spacings, ``(in_features, 1)`` each, by default
+    the spacing at each end. This is graphkan's one knot extension: :func:`make_grid`'s
+    layout, the grids :meth:`~graphkan.nn.KANLinear.update_grid` and ``extend_grid`` build
+    around their interior knots, and the padding the local de Boor scheme reads (the C++
+    kernels extend the same way, knot by knot, in ``knot()``).
+    """
+    if count == 0:
+        return knots
+    if left_step is None:
+        left_step = knots[:, 1:2] - knots[:, :1]
+    if right_step is None:
+        right_step = knots[:, -1:] - knots[:, -2:-1]
+    ramp = torch.arange(1, count + 1, dtype=knots.dtype, device=knots.device)
+    left = knots[:, :1] - left_step * ramp.flip(0)
+    right = knots[:, -1:] + right_step * ramp
+    return torch.cat([left, knots, right], dim=1)
+
+
 def _padded_grid(grid: Tensor, order: int) -> Tensor:
-    """Extend every knot vector by ``order`` knots per side (edge spacing repeated).
+    """Every knot vector extended by ``order`` knots per side (edge spacing repeated).
 
     The local de Boor scheme reads the ``2k`` knots around a span; padding lets spans
     next to the ends read "virtual" knots, whose functions are dropped afterwards.
     """
-    if order == 0:
-        return grid
-    steps = torch.arange(1, order + 1, dtype=grid.dtype, device=grid.device)
-    left = grid[:, :1] - (grid[:, 1:2] - grid[:, :1]) * steps.flip(0)
-    right = grid[:, -1:] + (grid[:, -1:] - grid[:, -2:-1]) * steps
-    return torch.cat([left, grid, right], dim=1)
+    return extend_knots(grid, order)
 
 
 def local_basis(

@@ -10,7 +10,13 @@ from torch import Tensor
 from torch.nn import Parameter
 from torch.nn.parameter import UninitializedBuffer, UninitializedParameter
 
-from graphkan.functional.bspline import bspline_basis, grid_problem, is_uniform_grid, make_grid
+from graphkan.functional.bspline import (
+    bspline_basis,
+    extend_knots,
+    grid_problem,
+    is_uniform_grid,
+    make_grid,
+)
 from graphkan.nn._kan_function import kan_linear, reference_kan_linear
 
 _OUT_OF_GRID = ("ignore", "warn", "clamp")
@@ -455,10 +461,7 @@ class KANLinear(torch.nn.Module):
     @staticmethod
     def _extend_knots(interior: Tensor, step: Tensor | tuple[Tensor, Tensor], k: int) -> Tensor:
         left_step, right_step = step if isinstance(step, tuple) else (step, step)
-        ramp = torch.arange(1, k + 1, dtype=interior.dtype, device=interior.device)
-        left = interior[:, :1] - left_step * ramp.flip(0)
-        right = interior[:, -1:] + right_step * ramp
-        return torch.cat([left, interior, right], dim=1)
+        return extend_knots(interior, k, left_step, right_step)
 
     def _apply(self, fn, recurse=True):  # type: ignore[override]
         super()._apply(fn, recurse)
