@@ -362,7 +362,8 @@ def _posekan(config: Any, edge_index: Tensor, **options: Any) -> PoseKAN:
         learnable_modulation=getattr(config, "learnable_modulation", False),
         center_input=getattr(config, "center_input", False),
         grid_range=_grid_range(config),
-        residual="input" if getattr(config, "initial_residual", True) else None,
+        # Config.validate refuses initial_residual=False for the official variant.
+        residual=None if config.variant == "paper" and not config.initial_residual else "input",
         **options,
     )
 

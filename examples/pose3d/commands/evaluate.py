@@ -150,6 +150,7 @@ def run_evaluation(
             "split": split,
             "checkpoint": str(checkpoint),
             "epoch": int(state["epoch"]),
+            "model": config.model,
             "variant": config.variant,
             "flip_test": bool(flip),
             "inference_s": infer_s,
@@ -185,8 +186,9 @@ def main(args: argparse.Namespace) -> int:
         device,
     )
     out = Path(args.out) if args.out else run_dir / f"eval-{results['dataset']}-{args.split}"
+    name = "PoseKAN" if config.model == "posekan" else config.model
     title = (
-        f"PoseKAN ({config.variant}, F={config.hidden}) on {results['dataset']} "
+        f"{name} ({config.variant}, F={config.hidden}) on {results['dataset']} "
         f"{args.split}, epoch {results['epoch']}"
     )
     md = format_markdown(results, title)

@@ -99,10 +99,20 @@ def draw_samples(model: Any, config: Any, args: argparse.Namespace, out: Path) -
     )
 
 
+def _kan_layers(model: Any) -> dict[str, Any]:
+    """The KAN layers by name; an InputError for a model without any (a baseline)."""
+    from graphkan.nn import KANLinear
+
+    layers = {n: m for n, m in model.named_modules() if isinstance(m, KANLinear)}
+    if not layers:
+        raise InputError(f"the checkpoint's model ({type(model).__name__}) has no KAN layers")
+    return layers
+
+
 def draw_activations(model: Any, layer: str | None, out: Path) -> Path:
     from examples.pose3d import plots
 
-    layers = model.kan_layers()
+    layers = _kan_layers(model)
     name = layer or next((n for n in layers if n.startswith("blocks.0.")), next(iter(layers)))
     if name not in layers:
         raise InputError(f"unknown layer {name!r}; expected one of {list(layers)}")
@@ -154,7 +164,7 @@ def main(args: argparse.Namespace) -> int:
         model, config, _ = load_trained_model(args.checkpoint, resolve_device(args.device))
     if args.list_layers:
         _need_model(args, "--list-layers")
-        print("\n".join(model.kan_layers()))
+        print("\n".join(_kan_layers(model)))
         return 0
     out = Path(args.out) if args.out else (run_dir or Path(".")) / "figures"
     written = []
