@@ -408,15 +408,14 @@ def _plt():
 def scatter_plot(records: Sequence[dict[str, Any]], path: Path) -> Path:
     """Parameters (log) vs test MPJPE, error bars = sd over seeds."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = plt.subplots(figsize=(8, 4.5))
     for label, rs in group(records).items():
         m, s = mean_sd([r["test_mpjpe"] for r in rs])
         ax.errorbar(rs[0]["params"], m, yerr=s, fmt="o", capsize=4, label=label)
-        ax.annotate(label, (rs[0]["params"], m), textcoords="offset points", xytext=(5, 4),
-                    fontsize=8)  # fmt: skip
     ax.set_xscale("log")
     ax.set_xlabel("parameters")
     ax.set_ylabel("test MPJPE (mm), mean ± sd over seeds")
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
