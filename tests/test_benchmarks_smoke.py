@@ -238,3 +238,37 @@ def test_reported_ratios_are_paired_ratios_to_the_reference(tmp_path, monkeypatc
         expected = fake.factor[name] / fake.factor[methods[0]]
         assert entries[name]["ratio"] == pytest.approx(expected, rel=1e-12), name
     assert len(fake.factor) == 3
+
+
+def test_kan_orders_benchmark_smoke(tmp_path):
+    from benchmarks import kan_orders
+
+    payload = kan_orders.main(
+        [
+            "--rows",
+            "64",
+            "--orders",
+            "1",
+            "4",
+            "--threads",
+            "1",
+            "--reps",
+            "3",
+            "--min-sample-ms",
+            "1",
+            "--in-features",
+            "16",
+            "--out-features",
+            "8",
+            "--out-dir",
+            str(tmp_path),
+        ]
+    )
+    cells = {(r["order"], r["grid"]) for r in payload["results"]}
+    assert cells == {(1, "uniform"), (1, "update_grid"), (4, "uniform"), (4, "update_grid")}
+    for record in payload["results"]:
+        low, high = record["ratio_iqr"]
+        assert 0 < low <= record["ratio"] <= high
+        assert record["graphkan_ms"] > 0 and record["floor_ms"] > 0
+    text = (tmp_path / "kan_orders.md").read_text()
+    assert "## 64 rows, 1 thread" in text and "| update_grid |" in text
