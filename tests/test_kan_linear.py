@@ -8,21 +8,17 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import KAN_BACKENDS, use_kan_backend
 from scipy.interpolate import BSpline
 
-from graphkan import _kernels
 from graphkan.functional import bspline_basis
 from graphkan.nn import KANLinear, _kan_function
 
 
-@pytest.fixture(autouse=True, params=["kernels", "torch"])
+@pytest.fixture(autouse=True, params=KAN_BACKENDS)
 def backend(request, monkeypatch):
     """Every test runs on the fused C++ kernels and on the plain torch implementation."""
-    if request.param == "torch":
-        monkeypatch.setattr(_kan_function, "_use_kernels", lambda x, order: False)
-    elif not _kernels.available():
-        pytest.skip(f"fused kernels unavailable: {_kernels.unavailable_reason()}")
-    return request.param
+    return use_kan_backend(request.param, monkeypatch)
 
 
 def reference_forward(layer: KANLinear, x: torch.Tensor, base=None) -> np.ndarray:

@@ -5,6 +5,7 @@ import threading
 
 import pytest
 import torch
+from conftest import KAN_BACKENDS, use_kan_backend
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from graphkan import _kernels
@@ -16,14 +17,10 @@ CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device 
 DEVICES = ["cpu", pytest.param("cuda", marks=CUDA)]
 
 
-@pytest.fixture(params=["kernels", "torch"])
+@pytest.fixture(params=KAN_BACKENDS)
 def backend(request, monkeypatch):
     """The fused C++ kernels and the plain torch implementation."""
-    if request.param == "torch":
-        monkeypatch.setattr(_kan_function, "_use_kernels", lambda x, order: False)
-    elif not _kernels.available():
-        pytest.skip(f"fused kernels unavailable: {_kernels.unavailable_reason()}")
-    return request.param
+    return use_kan_backend(request.param, monkeypatch)
 
 
 def _layer(*shape, seed=0, **kwargs) -> KANLinear:

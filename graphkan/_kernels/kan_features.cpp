@@ -247,6 +247,47 @@ struct UniformGrid {
   }
 };
 
+// Loads and stores of the L inputs of a chunk; a partial chunk (the end of a row, `count`
+// inputs) goes lane by lane (a guarded loop, which compilers keep inline instead of
+// calling memcpy for a few bytes).
+template <typename T, int L, bool kFull>
+struct Lanes {
+  int count;
+  inline __attribute__((always_inline)) Vec<T, L> get(const T* src) const {
+    if (kFull) return load<T, L>(src);
+    Vec<T, L> v = {};
+    for (int l = 0; l < L; ++l)
+      if (l < count) v[l] = src[l];
+    return v;
+  }
+  inline __attribute__((always_inline)) void put(T* dst, Vec<T, L> v) const {
+    if (kFull) {
+      store<T, L>(dst, v);
+    } else {
+      for (int l = 0; l < L; ++l)
+        if (l < count) dst[l] = v[l];
+    }
+  }
+};
+
+// The end of every chunk: the clamp's zero derivative outside the grid range, the SiLU
+// plane and its derivative, the input gradient. Returns x - x: zero, or NaN where x is
+// NaN or infinite (the row loop handles those inputs afterwards).
+template <typename T, int L, bool kGrad, bool kFull>
+inline __attribute__((always_inline)) Vec<T, L> finish_chunk(
+    const Lanes<T, L, kFull>& lanes, Vec<T, L> xv, Vec<T, L> lo, Vec<T, L> hi, Vec<T, L> acc,
+    const T* gate, T* block, const T* grad, T* grad_x, int64_t p, bool clamp, bool write_block) {
+  if (kGrad && clamp) acc = (xv < lo) | (xv > hi) ? Vec<T, L>{} : acc;  // d clamp / dx = 0
+  if (gate != nullptr) {
+    const Vec<T, L> s = lanes.get(gate + p);
+    if (kGrad)  // silu'(x) = s (1 + x (1 - s)) with s = sigmoid(x)
+      acc += lanes.get(grad + p) * (s * (T(1) + xv * (T(1) - s)));
+    if (write_block) lanes.put(block + p, xv * s);
+  }
+  if (kGrad) lanes.put(grad_x + p, acc);
+  return xv - xv;
+}
+
 // One row of the block, or of its input gradient, for the inputs [p, p + L) (fewer at
 // the end of the row: `count`, through a padded copy). Planes are `in` apart.
 template <typename T, int L, int K, bool kGrad, bool kFull>
@@ -255,23 +296,9 @@ inline __attribute__((always_inline)) Vec<T, L> uniform_chunk(
     int64_t p, int count, int64_t n, bool clamp, bool write_block) {
   typedef Vec<T, L> V;
   const int64_t in = g.in;
-  // The partial group goes lane by lane (a guarded loop, which compilers keep inline
-  // instead of calling memcpy for a few bytes).
-  auto get = [&](const T* src) __attribute__((always_inline)) {
-    if (kFull) return load<T, L>(src);
-    V v = {};
-    for (int l = 0; l < L; ++l)
-      if (l < count) v[l] = src[l];
-    return v;
-  };
-  auto put = [&](T* dst, V v) __attribute__((always_inline)) {
-    if (kFull) {
-      store<T, L>(dst, v);
-    } else {
-      for (int l = 0; l < L; ++l)
-        if (l < count) dst[l] = v[l];
-    }
-  };
+  const Lanes<T, L, kFull> lanes{count};
+  auto get = [&](const T* src) __attribute__((always_inline)) { return lanes.get(src); };
+  auto put = [&](T* dst, V v) __attribute__((always_inline)) { lanes.put(dst, v); };
   const V xv = get(x + p), lo = load<T, L>(&g.lo[p]), hi = load<T, L>(&g.hi[p]);
   const V inv_h = load<T, L>(&g.inv_h[p]);
   const V xc = clamp ? vmin<T, L>(vmax<T, L>(xv, lo), hi) : xv;
@@ -286,19 +313,9 @@ inline __attribute__((always_inline)) Vec<T, L> uniform_chunk(
     if (kGrad) acc += get(grad + (offset + i) * in + p) * cardinal_slope<T, L, K>(d);
     if (write_block) put(plane, cardinal<T, L, K>(d));
   }
-  if (kGrad) {
-    acc *= inv_h;
-    // d clamp / dx = 0 outside the grid range: only the base term is left there.
-    if (clamp) acc = (xv < lo) | (xv > hi) ? V{} : acc;
-  }
-  if (gate != nullptr) {
-    const V s = get(gate + p);
-    if (kGrad)  // silu'(x) = s (1 + x (1 - s)) with s = sigmoid(x)
-      acc += get(grad + p) * (s * (T(1) + xv * (T(1) - s)));
-    if (write_block) put(block + p, xv * s);
-  }
-  if (kGrad) put(grad_x + p, acc);
-  return xv - xv;  // zero, or NaN where x is NaN or infinite
+  if (kGrad) acc *= inv_h;
+  return finish_chunk<T, L, kGrad>(lanes, xv, lo, hi, acc, gate, block, grad, grad_x, p, clamp,
+                                   write_block);
 }
 
 // General grids (after update_grid, say): every B-spline of 16 neighbouring inputs by
@@ -353,21 +370,9 @@ inline __attribute__((always_inline)) Vec<T, L> knot_chunk(
   typedef Vec<T, L> V;
   const int64_t in = g.in, m = g.m, stride = g.padded;
   const int k = g.k;
-  auto get = [&](const T* src) __attribute__((always_inline)) {
-    if (kFull) return load<T, L>(src);
-    V v = {};
-    for (int l = 0; l < L; ++l)
-      if (l < count) v[l] = src[l];
-    return v;
-  };
-  auto put = [&](T* dst, V v) __attribute__((always_inline)) {
-    if (kFull) {
-      store<T, L>(dst, v);
-    } else {
-      for (int l = 0; l < L; ++l)
-        if (l < count) dst[l] = v[l];
-    }
-  };
+  const Lanes<T, L, kFull> lanes{count};
+  auto get = [&](const T* src) __attribute__((always_inline)) { return lanes.get(src); };
+  auto put = [&](T* dst, V v) __attribute__((always_inline)) { lanes.put(dst, v); };
   auto knot = [&](int64_t i) __attribute__((always_inline)) {
     return load<T, L>(&g.knots[i * stride + p]);
   };
@@ -403,14 +408,8 @@ inline __attribute__((always_inline)) Vec<T, L> knot_chunk(
     }
     if (write_block) put(block + (offset + i) * in + p, b[i]);
   }
-  if (kGrad && clamp) acc = (xv < lo) | (xv > hi) ? V{} : acc;  // d clamp / dx = 0 there
-  if (gate != nullptr) {
-    const V s = get(gate + p);
-    if (kGrad) acc += get(grad + p) * (s * (T(1) + xv * (T(1) - s)));
-    if (write_block) put(block + p, xv * s);
-  }
-  if (kGrad) put(grad_x + p, acc);
-  return xv - xv;  // zero, or NaN where x is NaN or infinite
+  return finish_chunk<T, L, kGrad>(lanes, xv, lo, hi, acc, gate, block, grad, grad_x, p, clamp,
+                                   write_block);
 }
 
 // Rows of fewer inputs than a vector has lanes (an input layer of 2 or 3 coordinates):
