@@ -69,7 +69,8 @@ ABLATION_AXES: dict[str, list[tuple[Any, dict[str, Any]]]] = {
     "s": [(v, {"s": v}) for v in (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)],
     "grid_size": [(v, {"grid_size": v}) for v in (3, 5, 8, 10)],
     "spline_order": [(v, {"spline_order": v}) for v in (1, 2, 3, 4)],
-    # The paper's F in {60, 120, 240} scaled by the quick preset's 32/240 ~ 1/8 -> x 2/15.
+    # Half and twice the quick preset's F = 32, which stands for the paper's 240 (the
+    # paper sweeps 60, 120, 240: quarter, half, full).
     "hidden": [(v, {"hidden": v}) for v in (16, 32, 64)],
     "variant": [("paper", {}), ("official", {"model": "posekan_official"})],
     "grid_update": [("off", {}), ("on", {"grid_update_every": 1, "grid_update_until": -1})],
