@@ -164,3 +164,20 @@ def test_bf16_autocast(small_graph, tmp_path):
     result = json.loads(out.read_text())
     assert result["config"]["autocast"] == "bf16"
     assert all(0 <= r["test_accuracy"] <= 1 for r in result["models"].values())
+
+
+def test_neighbor_loader_when_torch_sparse_or_pyg_lib_is_installed(tmp_path):
+    """PyG's NeighborLoader path (the optional 'sparse' extra; not installed in CI)."""
+    try:
+        import torch_sparse  # noqa: F401
+    except ImportError:
+        pytest.importorskip("pyg_lib", reason="NeighborLoader needs torch-sparse or pyg-lib")
+    out = tmp_path / "n.json"
+    args = ["--num-nodes", "300", "--avg-degree", "4", "--epochs", "2", "--hidden", "8",
+            "--threads", "1", "--quiet", "--models", "graphkan,gcn", "--match", "width",
+            "--batch-size", "64", "--loader", "neighbor", "--json", str(out)]
+    assert main(args) == 0
+    result = json.loads(out.read_text())
+    assert result["config"]["loader"] == "neighbor"
+    for r in result["models"].values():
+        assert r["time_per_epoch_s"] > 0 and 0.0 <= r["test_accuracy"] <= 1.0
