@@ -376,10 +376,9 @@ def _posegcn(config: Any, edge_index: Tensor) -> PoseKAN:
     return _posekan(config, edge_index, make_layer=PoseGCNLayer)
 
 
-def _semgcn(config: Any, edge_index: Tensor) -> nn.Module:
-    from examples.pose3d.baselines import SemGCN
-
-    return SemGCN(
+def _graph_baseline(cls: type[nn.Module], config: Any, edge_index: Tensor) -> nn.Module:
+    """A graph-convolution baseline (SemGCN, Modulated GCN) sized by the config."""
+    return cls(
         edge_index,
         config.num_joints,
         config.hidden,
@@ -387,19 +386,18 @@ def _semgcn(config: Any, edge_index: Tensor) -> nn.Module:
         config.dropout,
         center_input=getattr(config, "center_input", False),
     )
+
+
+def _semgcn(config: Any, edge_index: Tensor) -> nn.Module:
+    from examples.pose3d.baselines import SemGCN
+
+    return _graph_baseline(SemGCN, config, edge_index)
 
 
 def _modulated_gcn(config: Any, edge_index: Tensor) -> nn.Module:
     from examples.pose3d.baselines import ModulatedGCN
 
-    return ModulatedGCN(
-        edge_index,
-        config.num_joints,
-        config.hidden,
-        config.num_blocks,
-        config.dropout,
-        center_input=getattr(config, "center_input", False),
-    )
+    return _graph_baseline(ModulatedGCN, config, edge_index)
 
 
 def _martinez(config: Any, edge_index: Tensor) -> nn.Module:
