@@ -75,20 +75,15 @@ def make_grid(
 
 def check_grid(grid: Tensor, order: int) -> None:
     """Raise a ``ValueError`` unless ``grid`` is a valid ``(in_features, m)`` knot grid."""
-    if not isinstance(grid, Tensor) or grid.dim() != 2:
-        got = tuple(grid.shape) if isinstance(grid, Tensor) else type(grid).__name__
-        raise ValueError(f"grid must be a 2-D tensor (in_features, num_knots), got {got}")
+    if not isinstance(grid, Tensor):
+        raise ValueError(
+            f"grid must be a 2-D tensor (in_features, num_knots), got {type(grid).__name__}"
+        )
     if order < 0:
         raise ValueError(f"order must be >= 0, got {order}")
-    if grid.size(1) < order + 2:
-        raise ValueError(
-            f"a spline of order {order} needs at least {order + 2} knots per feature, "
-            f"got {grid.size(1)}"
-        )
-    if not bool(torch.isfinite(grid).all()):
-        raise ValueError("grid contains non-finite knots")
-    if not bool((grid.diff(dim=-1) > 0).all()):
-        raise ValueError("grid knots must be strictly increasing along each feature")
+    problem = grid_problem(grid, order)
+    if problem is not None:
+        raise ValueError(f"grid: {problem}")
 
 
 def grid_problem(grid: Tensor, order: int, grid_size: int | None = None) -> str | None:
@@ -97,7 +92,8 @@ def grid_problem(grid: Tensor, order: int, grid_size: int | None = None) -> str 
     are not checked on the ``meta`` device, which has none."""
     if grid.dim() != 2 or grid.size(1) < order + 2:
         return (
-            f"expected a 2-D (in_features, num_knots >= {order + 2}) grid, got {tuple(grid.shape)}"
+            f"expected a 2-D (in_features, num_knots) grid with at least {order + 2} knots "
+            f"per feature for order {order}, got {tuple(grid.shape)}"
         )
     if grid_size is not None and grid.size(1) != grid_size + 2 * order + 1:
         return (
@@ -110,7 +106,7 @@ def grid_problem(grid: Tensor, order: int, grid_size: int | None = None) -> str 
         return None
     if not bool(torch.isfinite(grid).all()):
         bad = int((~torch.isfinite(grid)).sum())
-        return f"{bad} knot(s) are NaN or infinite"
+        return f"{bad} knot(s) are non-finite (NaN or infinite)"
     if not bool((grid.diff(dim=-1) > 0).all()):
         return "knots must be strictly increasing along each feature"
     return None

@@ -287,79 +287,49 @@ class KANLinear(torch.nn.Module):
         Args:
             x (torch.Tensor): Inputs of shape ``(..., in_features)``.
         """
-        autocast_dtype = _autocast_dtype(x)
-        self._check_input(x, autocast=autocast_dtype is not None)
+        autocast = _autocast_dtype(x) is not None
+        self._check_input(x, autocast=autocast)
         shape = x.shape
         x = x.reshape(-1, self.in_features)
-        if autocast_dtype is not None:
-            return self._autocast_forward(x).reshape(*shape[:-1], self.out_features)
-        k = self.spline_order
-        if self.out_of_grid == "warn" and not torch.compiler.is_compiling():
-            low, high = self.grid[:, k], self.grid[:, -k - 1]
-            outside = int(((x < low) | (x > high)).sum())
-            if outside:
-                warnings.warn(
-                    f"KANLinear: {outside} of {x.numel()} inputs lie outside the grid "
-                    "range; there the splines no longer sum to one (call update_grid "
-                    "or use out_of_grid='clamp')",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
-        clamp = self.out_of_grid == "clamp"
-        if isinstance(self.base_activation, torch.nn.SiLU):
-            # SiLU is fused into the feature block: one product with [w_b | w_s c].
-            out = kan_linear(
-                x,
-                self.grid,
-                self.base_weight,
-                self.spline_weight,
-                self.spline_scaler,
-                self.bias,
-                k,
-                self._uniform,
-                clamp,
-            )
-        else:
-            base = F.linear(self.base_activation(x), self.base_weight, self.bias)
-            out = base + kan_linear(
-                x,
-                self.grid,
-                None,
-                self.spline_weight,
-                self.spline_scaler,
-                None,
-                k,
-                self._uniform,
-                clamp,
-            )
-        return out.reshape(*shape[:-1], self.out_features)
-
-    def _autocast_forward(self, x: Tensor) -> Tensor:
-        """The layer under autocast: basis in float32 (at least), products autocast."""
-        basis_dtype = torch.promote_types(self.spline_weight.dtype, torch.float32)
-        x = x.to(basis_dtype)
-        grid = self.grid.to(basis_dtype)
-        base_weight, bias = self.base_weight, self.bias
-        if not isinstance(self.base_activation, torch.nn.SiLU):
-            # The separate base branch: a plain linear layer, which autocast handles.
-            base = F.linear(self.base_activation(x), base_weight, bias)
-            base_weight = bias = None
-        else:
-            base = None
-        # The products inside (addmm, mm) are on autocast's lower-precision list, so they
-        # run in the autocast dtype; the elementwise basis arithmetic stays in float32.
-        out = reference_kan_linear(
+        grid, function = self.grid, kan_linear
+        if autocast:
+            # The basis in float32 (at least), through the plain-torch route: its products
+            # (addmm, mm) are on autocast's lower-precision list, so they run in the
+            # autocast dtype while the elementwise basis arithmetic stays in float32.
+            dtype = torch.promote_types(self.spline_weight.dtype, torch.float32)
+            x, grid, function = x.to(dtype), grid.to(dtype), reference_kan_linear
+        elif self.out_of_grid == "warn" and not torch.compiler.is_compiling():
+            self._warn_out_of_grid(x)
+        # SiLU is fused into the feature block: one product with [w_b | w_s c]; another
+        # base activation is a separate linear branch beside a spline-only product.
+        fused = isinstance(self.base_activation, torch.nn.SiLU)
+        out = function(
             x,
             grid,
-            base_weight,
+            self.base_weight if fused else None,
             self.spline_weight,
             self.spline_scaler,
-            bias,
+            self.bias if fused else None,
             self.spline_order,
             self._uniform,
             self.out_of_grid == "clamp",
         )
-        return out if base is None else base + out
+        if not fused:
+            out = F.linear(self.base_activation(x), self.base_weight, self.bias) + out
+        return out.reshape(*shape[:-1], self.out_features)
+
+    def _warn_out_of_grid(self, x: Tensor) -> None:
+        k = self.spline_order
+        low, high = self.grid[:, k], self.grid[:, -k - 1]
+        outside = int(((x < low) | (x > high)).sum())
+        if outside:
+            warnings.warn(
+                f"KANLinear: {outside} of {x.numel()} inputs lie outside the grid "
+                "range; there the splines no longer sum to one (call update_grid "
+                "or use out_of_grid='clamp')",
+                RuntimeWarning,
+                stacklevel=3,
+            )
 
     # ------------------------------------------------------------------ grids
     def _spline_values(self, x: Tensor, grid: Tensor, coefficients: Tensor) -> Tensor:
@@ -494,7 +464,11 @@ class KANLinear(torch.nn.Module):
         )
         # A loaded grid may come from update_grid: re-detect which basis path applies.
         if not self.is_lazy:
-            self._uniform = self.grid.device.type != "meta" and is_uniform_grid(self.grid)
+            self._uniform = self._grid_is_uniform()
+
+    def _grid_is_uniform(self) -> bool:
+        # A meta grid has no values to compare: take the general basis there.
+        return self.grid.device.type != "meta" and is_uniform_grid(self.grid)
 
     def _replace(self, grid: Tensor, coefficients: Tensor) -> None:
         like = self.spline_weight
@@ -503,7 +477,7 @@ class KANLinear(torch.nn.Module):
         with torch.inference_mode(False):
             self.grid = grid.to(dtype=self.grid.dtype, device=self.grid.device).clone()
             coefficients = coefficients.to(dtype=like.dtype, device=like.device).clone()
-        self._uniform = self.grid.device.type != "meta" and is_uniform_grid(self.grid)
+        self._uniform = self._grid_is_uniform()
         if coefficients.shape == like.shape:
             like.copy_(coefficients)
         else:
