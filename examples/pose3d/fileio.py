@@ -52,7 +52,9 @@ __all__ = [
 MANIFEST = "manifest.json"
 #: Temporary names: ``.<name>.<pid>.<random>.tmp`` (files) and ``.<name>.<pid>.<random>.set``
 #: / ``.old`` (staging and retired folders of an OutputSet); also the older ``.<name>.<pid>.tmp``.
-_TEMP = re.compile(r"^\..+\.(\d+)(\.[0-9a-f]{8})?\.(tmp|set|old)$")
+# The name part is lazy: a random part of eight decimal digits (one name in 44) must not
+# be read as the pid, or a live process's staging folder would look orphaned.
+_TEMP = re.compile(r"^\..+?\.(\d+)(\.[0-9a-f]{8})?\.(tmp|set|old)$")
 
 
 def _temp_name(path: Path, kind: str = "tmp") -> Path:

@@ -754,3 +754,16 @@ def test_resume_refuses_the_options_that_may_not_change(tmp_path, capsys):
     capsys.readouterr()
     assert main(["train", "--resume", run, "--epochs", "2", "--lr", "0.0005", "--no-progress"]) == 0
     assert json.loads((tmp_path / "r" / "log.json").read_text())[1]["lr"] == pytest.approx(5e-4)
+
+
+def test_a_live_processs_temporary_with_an_all_digit_random_part_is_kept(tmp_path):
+    """The random part of a temporary name can be all decimal digits; it must not be read
+    as the pid (which made a concurrent infer delete the other's staging folder)."""
+    from examples.pose3d import fileio
+
+    live = tmp_path / f".shared.{os.getpid()}.78222595.set"
+    live.mkdir()
+    dead = tmp_path / ".shared.999999999.0a1b2c3d.tmp"
+    dead.write_text("x")
+    fileio.remove_orphans(tmp_path)
+    assert live.exists() and not dead.exists()
