@@ -6,7 +6,7 @@ into an isolated build environment, maybe not the one the kernels will run with)
 
 - ``pip install --no-build-isolation .`` (or ``-e .``) with torch installed builds
   ``graphkan/_kernels/_kan_features*.so`` against that torch, plus ``_kan_features.json``
-  recording the torch version, C++ ABI and source hash it was built for; graphkan loads
+  recording the torch version, C++ ABI, source hash and flags it was built for; graphkan loads
   it when they match (graphkan/_kernels/__init__.py).
 - A plain ``pip install .`` (isolated build, no torch) installs pure Python: the kernels
   are then compiled on first use (or by ``python -m graphkan.kernels build``).
@@ -31,17 +31,17 @@ _PACKAGE = "graphkan._kernels"
 INFO = "_kan_features.json"  # what the library was built for (graphkan._kernels.build_info)
 
 
-def _kernel_info() -> dict[str, object]:
-    """graphkan._kernels.build_info(), from the file alone (importing the package would
-    import torch_geometric, which the build environment need not have)."""
+def _kernels_module():
+    """graphkan/_kernels/__init__.py on its own (importing the package would import
+    torch_geometric, which the build environment need not have)."""
     spec = importlib.util.spec_from_file_location("_graphkan_kernels", KERNELS / "__init__.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.build_info()
+    return module
 
 
 def _write_info(folder: Path) -> None:
-    (folder / INFO).write_text(json.dumps(_kernel_info(), indent=1) + "\n")
+    (folder / INFO).write_text(json.dumps(_kernels_module().build_info(), indent=1) + "\n")
 
 
 def _kernel_build() -> dict[str, object]:
@@ -73,11 +73,13 @@ def _kernel_build() -> dict[str, object]:
             if (built.parent / INFO).is_file():
                 _write_info(package)
 
+    flags = _kernels_module()
     extension = CppExtension(
         f"{_PACKAGE}._kan_features",
         [str((KERNELS / "kan_features.cpp").relative_to(ROOT))],
         # The JIT build's flags (graphkan/_kernels/__init__.py), without debug symbols.
-        extra_compile_args=["-O3", "-g0"],
+        extra_compile_args=[*flags.COMPILE_FLAGS, "-g0"],
+        extra_link_args=list(flags.LINK_FLAGS),
         optional=True,  # no library (a failed build) is not an error: JIT on first use
     )
     return {"ext_modules": [extension], "cmdclass": {"build_ext": BuildKernels}}

@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+import torch
+
 from graphkan import _kernels
 
 __all__ = ["available", "build", "origin", "unavailable_reason"]
@@ -44,7 +46,11 @@ def main(argv: list[str] | None = None) -> int:
     ok = build()
     if ok:
         where = {"prebuilt": "built at install time", "jit": "compiled on first use"}[origin()]
-        print(f"graphkan kernels: available (fused C++ CPU kernels, {where}: {origin()})")
+        threads = torch.get_num_threads()
+        print(
+            f"graphkan kernels: available (fused C++ CPU kernels, {where}: {origin()}; "
+            f"row loops on {_kernels.parallel_threads()} of {threads} torch threads)"
+        )
         return 0
     print(
         f"graphkan kernels: unavailable ({unavailable_reason()}); the torch implementation is used",

@@ -85,6 +85,7 @@ def test_a_prebuilt_library_is_used_only_for_this_torch_and_this_source(tmp_path
         ("torch", "0.0.1"),  # another torch: its C++ symbols differ
         ("cxx11_abi", not info["cxx11_abi"]),
         ("source_sha256", "0" * 64),  # kan_features.cpp edited since (editable install)
+        ("flags", ["-O3"]),  # built with other flags (before OpenMP was on, say)
     ]:
         _install_like(tmp_path, {**info, key: other})
         assert _kernels._prebuilt_library(tmp_path) is None, key
@@ -96,6 +97,26 @@ def test_build_is_current_sees_the_compiled_library():
     if _kernels.origin() == "prebuilt":
         pytest.skip("the kernels come from the install, not from torch's extension cache")
     assert _kernels._build_is_current()
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two CPUs")
+def test_the_row_loops_run_on_every_torch_thread():
+    # Fails for a library compiled without -fopenmp: at::parallel_for is then a plain loop.
+    if not _kernels.available():
+        pytest.skip(f"fused kernels unavailable: {_kernels.unavailable_reason()}")
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert _kernels.parallel_threads(rows=1024, grain=16) == 2
+        assert _kernels.parallel_threads(rows=16, grain=16) == 1  # one chunk: one thread
+        torch.set_num_threads(1)
+        assert _kernels.parallel_threads(rows=1024, grain=16) == 1
+    finally:
+        torch.set_num_threads(before)
+    maps = Path("/proc/self/maps")
+    if maps.is_file():  # one OpenMP runtime: the kernels use torch's own libgomp
+        runtimes = {line.split()[-1] for line in maps.read_text().splitlines() if "libgomp" in line}
+        assert len(runtimes) == 1, runtimes
 
 
 def _cli(*args, **env):

@@ -44,6 +44,14 @@ from torch import Tensor
 _NAME = "graphkan_kan_features"
 _SOURCE = Path(__file__).with_name("kan_features.cpp")
 _PREBUILT = "_kan_features"  # setup.py's extension: graphkan/_kernels/_kan_features*.so
+# The compiler and linker flags of both builds (setup.py reads them from here). -fopenmp is
+# what makes at::parallel_for parallel: its implementation is an inline `#pragma omp
+# parallel` in torch's headers, which a compiler without the flag ignores, so every row
+# loop would run on one thread whatever torch.set_num_threads says. The linker flag makes
+# the library depend on libgomp.so.1, which the dynamic loader resolves to the one torch
+# has already loaded (the same soname), so torch and the kernels share one thread pool.
+COMPILE_FLAGS = ("-O3", "-fopenmp")
+LINK_FLAGS = ("-fopenmp",)
 _origin: str | None = None  # "prebuilt" or "jit" once loaded
 _failed: str | None = None
 
@@ -79,11 +87,13 @@ def _source_hash() -> str:
 
 def build_info() -> dict[str, object]:
     """What a compiled library must match to be loaded: written beside the prebuilt library
-    by ``setup.py`` and compared with the running torch by :func:`_prebuilt_library`."""
+    by ``setup.py`` and compared with the running torch by :func:`_prebuilt_library` (a
+    library built with other flags, e.g. before OpenMP was on, is rebuilt)."""
     return {
         "torch": torch.__version__,
         "cxx11_abi": bool(torch._C._GLIBCXX_USE_CXX11_ABI),
         "source_sha256": _source_hash(),
+        "flags": list(COMPILE_FLAGS + LINK_FLAGS),
     }
 
 
@@ -133,7 +143,8 @@ def _jit_build() -> None:
     load(
         name=_NAME,
         sources=[str(_SOURCE)],
-        extra_cflags=["-O3"],
+        extra_cflags=list(COMPILE_FLAGS),
+        extra_ldflags=list(LINK_FLAGS),
         is_python_module=False,  # a library of torch.library operators, no Python module
         verbose=False,
     )
@@ -216,6 +227,13 @@ def release_workspace() -> None:
     """
     if _origin is not None:
         torch.ops.graphkan.release_workspace()
+
+
+def parallel_threads(rows: int = 1024, grain: int = 16) -> int:
+    """How many threads the kernels' row loops get for ``rows`` rows (at most
+    ``torch.get_num_threads()``; 0 without kernels). 1 on several threads would mean a
+    library compiled without OpenMP, whose loops all run on one thread."""
+    return int(torch.ops.graphkan.parallel_threads(rows, grain)) if available() else 0
 
 
 def workspace_bytes() -> int:

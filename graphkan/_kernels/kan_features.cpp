@@ -1423,6 +1423,17 @@ int64_t set_isa(int64_t level) {
 
 std::string option_names() { return Options::names(); }
 
+// How many threads at::parallel_for gives a loop over `rows` rows in chunks of at least
+// `grain` (the row loops' own grain is 16). 1 whatever torch.set_num_threads says means
+// the library was compiled without OpenMP, whose pragma at::parallel_for is made of.
+int64_t parallel_threads(int64_t rows, int64_t grain) {
+  std::atomic<uint64_t> seen{0};
+  at::parallel_for(0, rows, grain, [&](int64_t, int64_t) {
+    seen.fetch_or(uint64_t(1) << std::min(at::get_thread_num(), 63));
+  });
+  return __builtin_popcountll(seen.load());
+}
+
 }  // namespace
 
 // One route in: torch.library operators, called the same way in eager code and under
@@ -1441,6 +1452,7 @@ TORCH_LIBRARY(graphkan, m) {
   m.def("workspace_bytes() -> int", &workspace_bytes);
   m.def("set_isa(int level) -> int", &set_isa);
   m.def("option_names() -> str", &option_names);
+  m.def("parallel_threads(int rows, int grain) -> int", &parallel_threads);
 }
 
 TORCH_LIBRARY_IMPL(graphkan, CPU, m) {
