@@ -9,9 +9,10 @@ then do not matter), and reports the time per call.
 
 Peak memory is read from the torch profiler's allocator events (``profile_memory=True``):
 every allocation and free made through c10's CPU allocator, including those of
-``torch.compile``-generated code, in time order. The peak of their running sum is the
-largest amount of tensor memory the step held *on top of* what was alive before it
-(inputs and parameters), which is what a training step costs beyond its inputs.
+``torch.compile``-generated code, in time order, with their addresses. The largest amount
+of memory allocated during the step and not yet freed is what the step held *on top of*
+what was alive before it (inputs and parameters): what a training step costs beyond its
+inputs. Frees of memory allocated before the step are not subtracted.
 """
 
 from __future__ import annotations
@@ -324,13 +325,22 @@ def interleaved_groups(
 def peak_memory_bytes(step: Callable[[], Any]) -> int:
     """Peak extra tensor memory (bytes) that one call of ``step`` holds on the CPU.
 
+    Only memory allocated during the call counts: each allocation event carries its
+    address, and a free is subtracted only when it frees one of those. Frees of tensors
+    allocated before the call (a step that first drops the previous step's gradients, say)
+    are ignored; subtracting them made the peak depend on what earlier profiled calls had
+    left alive (the profiler knows the size of every block allocated while it was on), and
+    gave the floor's peak at 0.1-1x its true value in some cases.
+
     Args:
         step: The work to measure. Whatever it returns is dropped before the profiler
             stops, so outputs that the step keeps alive are still counted at their peak.
 
     Returns:
-        The maximum of the running sum of allocator events during the call (0 if none).
+        The maximum over the call of the bytes it had allocated and not yet freed (0 if
+        none).
     """
+    from torch._C._profiler import _EventType
     from torch.profiler import ProfilerActivity, profile
 
     gc.collect()
@@ -339,13 +349,23 @@ def peak_memory_bytes(step: Callable[[], Any]) -> int:
         profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof,
     ):
         step()
-    events = [e for e in prof.profiler.kineto_results.events() if e.name() == "[memory]"]
-    events.sort(key=lambda e: e.start_ns())
+    allocations = []
+    pending = list(prof.profiler.kineto_results.experimental_event_tree())
+    while pending:  # every node of every thread's tree
+        node = pending.pop()
+        pending.extend(node.children)
+        if node.tag == _EventType.Allocation and node.extra_fields.device.type == "cpu":
+            allocations.append((node.start_time_ns, node.extra_fields))
+    allocations.sort(key=lambda item: item[0])
+    live: dict[int, int] = {}
     current = peak = 0
-    for event in events:
-        # Only CPU allocations matter here (this is a CPU benchmark).
-        current += event.nbytes()
-        peak = max(peak, current)
+    for _, event in allocations:
+        if event.alloc_size > 0:
+            live[event.ptr] = live.get(event.ptr, 0) + event.alloc_size
+            current += event.alloc_size
+            peak = max(peak, current)
+        else:
+            current -= live.pop(event.ptr, 0)
     return peak
 
 

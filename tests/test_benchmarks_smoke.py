@@ -58,6 +58,24 @@ def test_peak_memory_counts_a_known_allocation() -> None:
     assert 4 * 2**20 <= peak < 5 * 2**20
 
 
+def test_peak_memory_ignores_frees_of_memory_from_before_the_step() -> None:
+    # A step that first drops what an earlier (profiled) step kept, as the benchmarks'
+    # steps drop the previous gradients: its peak is what it allocates itself, 2 MiB.
+    import torch
+
+    kept: list[torch.Tensor] = []
+    first = harness.peak_memory_bytes(lambda: kept.append(torch.ones(1 << 20)))  # 4 MiB
+    assert 4 * 2**20 <= first < 5 * 2**20 and kept
+
+    def step() -> None:
+        kept.clear()
+        a, b = torch.ones(1 << 18), torch.ones(1 << 18)  # 1 MiB each, held together
+        assert a.sum() == b.sum()
+
+    peak = harness.peak_memory_bytes(step)
+    assert 2 * 2**20 <= peak < 3 * 2**20
+
+
 def test_propagation_tiny_all_paths_agree(tmp_path: Path) -> None:
     payload = propagation.main(
         ["--sizes", "skeleton:3", "random:300:2000", *FAST, "--out-dir", str(tmp_path)]
