@@ -19,10 +19,17 @@ Timed, interleaved round-robin (each sample runs one method's steps for at least
   ``examples.pose3d.grids.update_kan_grids`` on a training batch, which moves every
   KANLinear grid to the data (non-uniform). The quick preset updates the grids after each
   of its first epochs, so this is the state most of its training runs in;
+- ``posekan floor (products only)``: posegcn with each ``nn.Linear(in, out)`` replaced by
+  ``nn.Linear((G+k+1)·in, out)`` on ``G+k+1`` copies of its input
+  (:class:`CopiedBlockLinear`): PoseKAN's model with every KAN layer at its floor, the
+  three products of a ``KANLinear`` on a block that costs one copy to build. It bounds
+  what any KAN implementation can reach in this model: its ratio to posegcn is the best
+  the goal below can be, and PoseKAN's ratio to it is what is left to gain;
 - ``posegcn (nn.Linear)``: the reference.
 
-Reported per thread count: training samples/s of each, and the ratio PoseKAN step time /
-posegcn step time (median of per-round ratios; issue 13's goal: <= 1.5).
+Reported per thread count: training samples/s of each, the ratio of each step time to
+posegcn's (median of per-round ratios; issue 13's goal: PoseKAN <= 1.5), and PoseKAN's
+ratio to the floor model.
 
 Run ``python benchmarks/pose3d_train.py --help`` for the options; the full run (1 and 2
 threads) takes about 4 minutes, ``--quick`` under a minute.
@@ -37,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch import nn
 
 try:  # imported as benchmarks.pose3d_train (tests, python -m) or run as a script
     from benchmarks import _harness as H
@@ -48,12 +56,40 @@ except ImportError:  # pragma: no cover - script mode
     sys.path.append(str(Path(__file__).resolve().parents[1]))
 
 REFERENCE = "posegcn (nn.Linear)"
-METHODS = ["posekan (uniform grids)", "posekan (after update_grid)", REFERENCE]
+FLOOR_MODEL = "posekan floor (products only)"
+METHODS = ["posekan (uniform grids)", "posekan (after update_grid)", FLOOR_MODEL, REFERENCE]
 GOAL_RATIO = 1.5
 
 
 def _model_name(method: str) -> str:
-    return method.split()[0]
+    return "posegcn" if method == FLOOR_MODEL else method.split()[0]
+
+
+class CopiedBlockLinear(nn.Module):
+    """``nn.Linear(copies·in, out)`` on ``copies`` side-by-side copies of the input: the
+    products of a ``KANLinear`` with ``copies = G + k + 1`` planes (the same three matrix
+    products, forward and backward), on a block that costs one copy to build instead of a
+    basis evaluation. No KAN implementation can be faster than this in the model."""
+
+    def __init__(self, in_features: int, out_features: int, copies: int) -> None:
+        super().__init__()
+        self.copies = copies
+        self.linear = nn.Linear(copies * in_features, out_features)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.linear(torch.cat([x] * self.copies, dim=-1))
+
+
+def floor_model(model: nn.Module, copies: int) -> nn.Module:
+    """posegcn with each layer's ``nn.Linear(in, out)`` replaced by
+    :class:`CopiedBlockLinear`: PoseKAN's architecture with its KAN layers at their floor."""
+    from examples.pose3d.baselines.posegcn import PoseGCNLayer
+
+    for layer in model.modules():
+        if isinstance(layer, PoseGCNLayer):
+            old = layer.linear
+            layer.linear = CopiedBlockLinear(old.in_features, old.out_features, copies)
+    return model
 
 
 def make_trainer_step(
@@ -86,6 +122,8 @@ def make_trainer_step(
     skeleton = get_skeleton(config.num_joints)
     torch.manual_seed(seed)  # the same initial weights for the two PoseKAN variants
     model = build_model(config, skeleton.edge_index())
+    if method == FLOOR_MODEL:
+        model = floor_model(model, config.grid_size + config.spline_order + 1)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, amsgrad=True)
     if method == "posekan (after update_grid)":
         pick = torch.randperm(len(inputs), generator=torch.Generator().manual_seed(seed))
@@ -224,6 +262,7 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> dict[str, Any]:
                         "step_iqr_ms": st.iqr * 1e3,
                         "samples_per_s": batch / st.median,
                         "ratio": H.paired_ratio(st, ref),
+                        "ratio_to_floor_model": H.paired_ratio(st, stats[FLOOR_MODEL]),
                         "rounds": st.n,
                         "steps_per_sample": st.number,
                         "samples": st.samples,
@@ -240,7 +279,7 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> dict[str, Any]:
             "met": r["ratio"] <= GOAL_RATIO,
         }
         for r in results
-        if r["method"] != REFERENCE
+        if r["method"] not in (REFERENCE, FLOOR_MODEL)
     ]
     return {
         "config": {"frames": len(inputs), "preset": "quick", "overrides": overrides},
@@ -259,8 +298,11 @@ def render_markdown(payload: dict[str, Any]) -> str:
         "",
         f"Preset `quick` with overrides {cfg['overrides'] or 'none'}; batches drawn from "
         f"{cfg['frames']} training frames. One step = the trainer's per-batch work "
-        "(gather, flip augmentation, forward, loss, backward, AMSGrad). Ratio: PoseKAN "
-        "step time over posegcn step time, the median of per-round ratios (interleaved).",
+        "(gather, flip augmentation, forward, loss, backward, AMSGrad). Ratios: step time "
+        "over posegcn's, and over the floor model's (posegcn with each nn.Linear(in, out) "
+        "replaced by nn.Linear((G+k+1)·in, out) on copies of its input: PoseKAN with its "
+        "KAN layers at their floor, the best any KAN implementation can do here), each the "
+        "median of per-round ratios (interleaved).",
         "",
     ]
     rows = [
@@ -271,13 +313,23 @@ def render_markdown(payload: dict[str, Any]) -> str:
             f"{r['samples_per_s']:.0f}",
             f"{r['step_ms']:.2f} (IQR {r['step_iqr_ms']:.2f})",
             H.fmt_ratio(r["ratio"]),
+            H.fmt_ratio(r["ratio_to_floor_model"]),
             f"{r['rounds']}x{r['steps_per_sample']}",
         ]
         for r in payload["results"]
     ]
     lines += [
         H.markdown_table(
-            ["model", "threads", "parameters", "samples/s", "step ms", "× posegcn", "samples"],
+            [
+                "model",
+                "threads",
+                "parameters",
+                "samples/s",
+                "step ms",
+                "× posegcn",
+                "× floor model",
+                "samples",
+            ],
             rows,
         ),
         "",

@@ -155,7 +155,7 @@ def test_basis_values_and_derivatives_equal_numpy(basis, in_features, grid_size,
         options = _kernels.KernelOptions(
             0, True, False, basis=layer._basis_id, num_bases=layer.num_bases
         ).packed()
-        block = torch.ops.graphkan.kan_features(x, layer.grid, None, options)
+        block = torch.ops.graphkan.kan_features(x, layer.grid, False, options)
         planes = block.view(x.size(0), layer.num_bases, in_features).transpose(1, 2)
         np.testing.assert_allclose(planes.numpy(), want, rtol=0, atol=1e-12)
 
@@ -241,19 +241,17 @@ def _grid(basis: str, in_features: int, grid_size: int, dtype, seed: int) -> tor
 
 
 def _kernel_pair(x, grid, basis_id, n, base, clamp, seed):
-    gate = torch.sigmoid(x) if base else None
-
     def options(write_block=False):
         return _kernels.KernelOptions(
             0, True, clamp, write_block=write_block, basis=basis_id, num_bases=n
         ).packed()
 
-    block = torch.ops.graphkan.kan_features(x, grid, gate, options())
+    block = torch.ops.graphkan.kan_features(x, grid, base, options())
     generator = torch.Generator().manual_seed(seed)
     grad = torch.randn(block.shape, generator=generator, dtype=x.dtype)
     written = grad.clone()
-    grad_x = torch.ops.graphkan.kan_features_grad_x(x, grid, written, gate, options(True))
-    only = torch.ops.graphkan.kan_features_grad_x(x, grid, grad.clone(), gate, options())
+    grad_x = torch.ops.graphkan.kan_features_grad_x(x, grid, written, base, options(True))
+    only = torch.ops.graphkan.kan_features_grad_x(x, grid, grad.clone(), base, options())
     want_block = _kan_function.features(x, grid, 0, True, base, clamp, basis_id, n)
     want_grad = _kan_function.features_grad_x(x, grid, grad, 0, True, base, clamp, basis_id, n)
     return block, grad_x, written, only, want_block, want_grad

@@ -416,9 +416,41 @@ def test_pose3d_training_benchmark_smoke(tmp_path: Path) -> None:
     # Same architecture, KANLinear in place of nn.Linear: more parameters, same width.
     assert kan["model"] == "posekan" and kan["parameters"] > reference["parameters"]
     assert len(payload["goals"]) == 2 and payload["config"]["overrides"] == {"hidden": 8}
+    floor = by_method[pose3d_train.FLOOR_MODEL]
+    assert floor["ratio_to_floor_model"] == pytest.approx(1.0) and floor["model"] == "posegcn"
     # The benchmark sets the trainer's determinism for its steps and restores it after.
     assert torch.are_deterministic_algorithms_enabled() == deterministic
     assert "× posegcn" in (tmp_path / "pose3d_train.md").read_text()
+
+
+def test_the_pose3d_floor_model_does_posekans_products() -> None:
+    # The floor model stands for PoseKAN with every KAN layer at its floor: FlopCounterMode
+    # (which counts the fused KAN operators as their products) must give both the same
+    # FLOPs, forward and backward, and the floor model must have PoseKAN's shapes.
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from examples.pose3d.config import resolve_config
+    from examples.pose3d.model import build_model
+    from examples.pose3d.skeleton import get_skeleton
+
+    pose3d_train = importlib.import_module("benchmarks.pose3d_train")
+    flops = {}
+    for name in ("posekan", "floor"):
+        config = resolve_config(
+            "quick", overrides={"model": "posegcn" if name == "floor" else name, "hidden": 8}
+        )
+        model = build_model(config, get_skeleton(config.num_joints).edge_index())
+        if name == "floor":
+            copies = config.grid_size + config.spline_order + 1
+            model = pose3d_train.floor_model(model, copies)
+            linears = [m for m in model.modules() if isinstance(m, pose3d_train.CopiedBlockLinear)]
+            assert linears and all(m.linear.in_features % copies == 0 for m in linears)
+        x = torch.rand(3, config.num_joints, 2) * 2 - 1
+        with FlopCounterMode(display=False) as counter:
+            model(x).sum().backward()
+        flops[name] = counter.get_total_flops()
+    assert flops["posekan"] == flops["floor"] > 0
 
 
 def test_shared_cli_fills_each_mode_and_thread_defaults() -> None:

@@ -7,6 +7,9 @@ give the torch implementation's block and input gradient for any row width, any 
 with and without the SiLU plane, clamped or not, at knots, outside the grid and for NaN/inf.
 """
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -24,24 +27,20 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def _gate(x: torch.Tensor, base: bool) -> torch.Tensor | None:
-    return torch.sigmoid(x) if base else None
-
-
 def _options(order, uniform, clamp, write_block=False) -> list[int]:
     return _kernels.KernelOptions(order, uniform, clamp, write_block=write_block).packed()
 
 
 def kernel_features(x, grid, order, uniform, base, clamp):
     """The C++ block pass; ``_kan_function.features`` is the torch reference."""
-    return torch.ops.graphkan.kan_features(x, grid, _gate(x, base), _options(order, uniform, clamp))
+    return torch.ops.graphkan.kan_features(x, grid, base, _options(order, uniform, clamp))
 
 
 def kernel_grad_x(x, grid, grad, order, uniform, base, clamp, write_block=False):
     """The C++ backward pass: ``(dL/dx, the block written over grad or None)``."""
     grad = grad.contiguous()
     grad_x = torch.ops.graphkan.kan_features_grad_x(
-        x, grid, grad, _gate(x, base), _options(order, uniform, clamp, write_block)
+        x, grid, grad, base, _options(order, uniform, clamp, write_block)
     )
     return grad_x, (grad if write_block else None)
 
@@ -304,7 +303,7 @@ def test_the_python_options_mirror_the_cpp_ones():
     names = torch.ops.graphkan.option_names().split(",")
     assert names == list(_kernels.KernelOptions._fields)
     with pytest.raises(RuntimeError, match="kernel options expected"):
-        torch.ops.graphkan.kan_features(torch.zeros(2, 3), make_grid(3, 5, 3), None, [3, 1])
+        torch.ops.graphkan.kan_features(torch.zeros(2, 3), make_grid(3, 5, 3), False, [3, 1])
 
 
 def test_optional_tensors_are_none():
@@ -345,3 +344,27 @@ def test_flop_counter_counts_the_fused_layer_as_its_floor(basis, base_activation
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
         layer(x.detach())
     assert counter.get_total_flops() == 2 * rows * out_features * width * in_features
+
+
+def test_a_flop_counter_entered_before_the_kernels_load_counts_them():
+    # The kernels load on the first forward, inside the counter, which has copied the
+    # formulas it knows when it was created: a fresh process, as a user counting the FLOPs
+    # of a freshly built model has.
+    code = (
+        "import torch\n"
+        "from torch.utils.flop_counter import FlopCounterMode\n"
+        "from graphkan import _kernels\n"
+        "from graphkan.nn import KANLinear\n"
+        "layer = KANLinear(6, 5)\n"
+        "assert _kernels._origin is None  # not loaded yet\n"
+        "with torch.no_grad(), FlopCounterMode(display=False) as counter:\n"
+        "    layer(torch.rand(37, 6))\n"
+        "assert _kernels._origin is not None\n"
+        "print(counter.get_total_flops())\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=600
+    )
+    assert result.returncode == 0, result.stderr
+    width = 5 + 3 + 1  # G + k B-splines and the SiLU plane
+    assert int(result.stdout.split()[-1]) == 2 * 37 * 5 * width * 6

@@ -328,3 +328,20 @@ def _register_flop_formulas() -> None:
         register_flop_formula(forward)(_forward_flops)
     if backward not in flop_registry:
         register_flop_formula(backward)(_backward_flops)
+    _teach_active_flop_counters((forward, backward))
+
+
+def _teach_active_flop_counters(operators) -> None:
+    """Give the formulas to every FlopCounterMode active now. A counter copies the global
+    registry when it is created, and the kernels load lazily, on the first forward: a
+    model's first forward inside a counter would otherwise count its KAN layers as 0 FLOPs
+    in that counter (a FLOP count of a freshly built model, the usual case)."""
+    from torch.utils._python_dispatch import _get_current_dispatch_mode_stack
+    from torch.utils.flop_counter import flop_registry
+
+    for mode in _get_current_dispatch_mode_stack():
+        counter = getattr(mode, "counter", mode)  # FlopCounterMode's dispatch mode
+        registry = getattr(counter, "flop_registry", None)
+        if isinstance(registry, dict):
+            for operator in operators:
+                registry.setdefault(operator, flop_registry[operator])

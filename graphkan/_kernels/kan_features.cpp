@@ -330,157 +330,7 @@ struct Lanes {
   }
 };
 
-// The end of every chunk: the clamp's zero derivative outside the grid range, the SiLU
-// plane and its derivative, the input gradient. Returns x - x: zero, or NaN where x is
-// NaN or infinite (the row loop handles those inputs afterwards).
-template <typename T, int L, bool kGrad, bool kFull>
-inline __attribute__((always_inline)) Vec<T, L> finish_chunk(
-    const Lanes<T, L, kFull>& lanes, Vec<T, L> xv, Vec<T, L> lo, Vec<T, L> hi, Vec<T, L> acc,
-    const T* gate, T* block, const T* grad, T* grad_x, int64_t p, bool clamp, bool write_block) {
-  if (kGrad && clamp) acc = (xv < lo) | (xv > hi) ? Vec<T, L>{} : acc;  // d clamp / dx = 0
-  if (gate != nullptr) {
-    const Vec<T, L> s = lanes.get(gate + p);
-    if (kGrad)  // silu'(x) = s (1 + x (1 - s)) with s = sigmoid(x)
-      acc += lanes.get(grad + p) * (s * (T(1) + xv * (T(1) - s)));
-    if (write_block) lanes.put(block + p, xv * s);
-  }
-  if (kGrad) lanes.put(grad_x + p, acc);
-  return xv - xv;
-}
-
-// One row of the block, or of its input gradient, for the inputs [p, p + L) (fewer at
-// the end of the row: `count`, through a padded copy). Planes are `in` apart.
-template <typename T, int L, int K, bool kGrad, bool kFull>
-inline __attribute__((always_inline)) Vec<T, L> uniform_chunk(
-    const UniformGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
-    int64_t p, int count, int64_t n, bool clamp, bool write_block) {
-  typedef Vec<T, L> V;
-  const int64_t in = g.in;
-  const Lanes<T, L, kFull> lanes{count};
-  auto get = [&](const T* src) __attribute__((always_inline)) { return lanes.get(src); };
-  auto put = [&](T* dst, V v) __attribute__((always_inline)) { lanes.put(dst, v); };
-  const V xv = get(x + p), lo = load<T, L>(&g.lo[p]), hi = load<T, L>(&g.hi[p]);
-  const V inv_h = load<T, L>(&g.inv_h[p]);
-  const V xc = clamp ? vmin<T, L>(vmax<T, L>(xv, lo), hi) : xv;
-  V pos = (xc - load<T, L>(&g.t0[p])) * inv_h;
-  pos = pos > T(0) ? pos : V{};  // also maps NaN to 0
-  pos = vmin<T, L>(pos, V{} + g.last);
-  const int64_t offset = gate != nullptr ? 1 : 0;
-  V acc = {};
-  for (int64_t i = 0; i < n; ++i) {
-    const V d = pos - T(i + 0.5 * (K + 1));
-    T* plane = block + (offset + i) * in + p;
-    if (kGrad) acc += get(grad + (offset + i) * in + p) * cardinal_slope<T, L, K>(d);
-    if (write_block) put(plane, cardinal<T, L, K>(d));
-  }
-  if (kGrad) acc *= inv_h;
-  return finish_chunk<T, L, kGrad>(lanes, xv, lo, hi, acc, gate, block, grad, grad_x, p, clamp,
-                                   write_block);
-}
-
-// General grids (after update_grid, say): every B-spline of 16 neighbouring inputs by
-// the full Cox-de Boor recursion on vectors, level by level, from the knots stored
-// transposed (knot i of every input is contiguous) and the reciprocal knot differences
-// of each level, computed once per call. The recursion costs about k (G + k) fused
-// multiply-adds per input, a few per cent of the matrix product that follows. The
-// intervals are half-open [t_i, t_{i+1}) except the last, which is closed, as in the
-// local scheme (graphkan/functional/bspline.py).
-constexpr int64_t kMaxVectorKnots = 40;  // grids with more knots take the scalar scheme
-
-template <typename T>
-struct KnotGrid {
-  std::vector<T> knots, inv_left, inv_right, lo, hi;
-  int64_t in, padded, m;
-  int k;
-  KnotGrid(const T* grid, int64_t in_, int64_t m_, int k_)
-      : in(in_), padded((in_ + kMaxLanes - 1) / kMaxLanes * kMaxLanes), m(m_), k(k_) {
-    // Padding lanes get the knots 0, 1, 2, ...: finite differences, results unused.
-    knots.resize(m * padded);
-    for (int64_t i = 0; i < m; ++i)
-      for (int64_t p = 0; p < padded; ++p) knots[i * padded + p] = p < in ? grid[p * m + i] : T(i);
-    inv_left.assign((k + 1) * (m - 1) * padded, T(0));
-    inv_right.assign((k + 1) * (m - 1) * padded, T(0));
-    for (int level = 1; level <= k; ++level)
-      for (int64_t i = 0; i + level + 1 < m; ++i)
-        for (int64_t p = 0; p < padded; ++p) {
-          const int64_t at = (level * (m - 1) + i) * padded + p;
-          inv_left[at] = T(1) / (knot(i + level, p) - knot(i, p));
-          inv_right[at] = T(1) / (knot(i + level + 1, p) - knot(i + 1, p));
-        }
-    lo.resize(padded);
-    hi.resize(padded);
-    for (int64_t p = 0; p < padded; ++p) {
-      lo[p] = knot(k, p);  // the grid range, where clamping stops
-      hi[p] = knot(m - k - 1, p);
-    }
-  }
-  T knot(int64_t i, int64_t p) const { return knots[i * padded + p]; }
-  const T* level_left(int level, int64_t i) const {
-    return &inv_left[(level * (m - 1) + i) * padded];
-  }
-  const T* level_right(int level, int64_t i) const {
-    return &inv_right[(level * (m - 1) + i) * padded];
-  }
-};
-
-template <typename T, int L, bool kGrad, bool kFull>
-inline __attribute__((always_inline)) Vec<T, L> knot_chunk(
-    const KnotGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
-    int64_t p, int count, int64_t n, bool clamp, bool write_block) {
-  typedef Vec<T, L> V;
-  const int64_t in = g.in, m = g.m, stride = g.padded;
-  const int k = g.k;
-  const Lanes<T, L, kFull> lanes{count};
-  auto get = [&](const T* src) __attribute__((always_inline)) { return lanes.get(src); };
-  auto put = [&](T* dst, V v) __attribute__((always_inline)) { lanes.put(dst, v); };
-  auto knot = [&](int64_t i) __attribute__((always_inline)) {
-    return load<T, L>(&g.knots[i * stride + p]);
-  };
-  const V xv = get(x + p), lo = load<T, L>(&g.lo[p]), hi = load<T, L>(&g.hi[p]);
-  const V xc = clamp ? vmin<T, L>(vmax<T, L>(xv, lo), hi) : xv;
-  V b[kMaxVectorKnots], lower[kMaxVectorKnots];
-  // Order 0: the indicator of each interval (NaN fails every comparison: all zero).
-  // (Selecting with the comparison masks, `mask ? one : zero`, made GCC's AVX-512 code
-  // five times slower than its AVX2 code; the masks are -1/0 integers, converted here.)
-  V left = knot(0);
-  for (int64_t i = 0; i + 2 < m; ++i) {
-    const V right = knot(i + 1);
-    b[i] = -__builtin_convertvector((xc >= left) & (xc < right), V);
-    left = right;
-  }
-  b[m - 2] = -__builtin_convertvector((xc >= left) & (xc <= knot(m - 1)), V);  // closed
-  for (int level = 1; level <= k; ++level) {
-    if (kGrad && level == k)
-      for (int64_t i = 0; i + level < m; ++i) lower[i] = b[i];
-    for (int64_t i = 0; i + level + 1 < m; ++i) {
-      const V to_left = (xc - knot(i)) * load<T, L>(g.level_left(level, i) + p);
-      const V to_right = (knot(i + level + 1) - xc) * load<T, L>(g.level_right(level, i) + p);
-      b[i] = to_left * b[i] + to_right * b[i + 1];
-    }
-  }
-  const int64_t offset = gate != nullptr ? 1 : 0;
-  V acc = {};
-  for (int64_t i = 0; i < n; ++i) {
-    if (kGrad) {  // B'_{i,k} = k (B_{i,k-1} / (t_{i+k} - t_i) - B_{i+1,k-1} / (t_{i+k+1} - t_{i+1}))
-      const V slope = T(k) * (lower[i] * load<T, L>(g.level_left(k, i) + p) -
-                              lower[i + 1] * load<T, L>(g.level_right(k, i) + p));
-      acc += get(grad + (offset + i) * in + p) * slope;
-    }
-    if (write_block) put(block + (offset + i) * in + p, b[i]);
-  }
-  return finish_chunk<T, L, kGrad>(lanes, xv, lo, hi, acc, gate, block, grad, grad_x, p, clamp,
-                                   write_block);
-}
-
-
-// ---------------------------------------------------------------------------------------
-// The other bases (graphkan/functional/bases.py has their torch reference and the maths):
-// Gaussian RBF on per-feature centres (grid (in, G)), Chebyshev T_0..T_{n-1} of tanh z
-// and Fourier cos(kz), sin(kz) (grid (in, 2) = [a, b], z = (2x - a - b) / (b - a)). Their
-// transcendental functions are vectorised here (exp by Cody-Waite reduction and a Taylor
-// polynomial, sin / cos by reduction modulo pi/2), within a few ulps of the C library's.
-enum BasisId { kBSpline = 0, kRbf = 1, kChebyshev = 2, kFourier = 3 };
-
+// exp and sigmoid of vectors (the SiLU plane below and the other bases further down).
 template <typename T> struct IntOf;
 template <> struct IntOf<float> { typedef int32_t type; };
 template <> struct IntOf<double> { typedef int64_t type; };
@@ -531,6 +381,170 @@ inline __attribute__((always_inline)) Vec<T, L> vexp(Vec<T, L> v) {
   result = v > highest ? V{} + std::numeric_limits<T>::infinity() : result;
   return result;
 }
+
+// sigmoid(v) = 1 / (1 + exp(-v)) for every lane: the gate of the SiLU plane x * sigmoid(x),
+// computed where x is loaded instead of in a torch pass of its own (torch.sigmoid ran at
+// about 1.5 ns per value here, a tenth of a small layer's time). 0 at -inf, 1 at +inf.
+template <typename T, int L>
+inline __attribute__((always_inline)) Vec<T, L> vsigmoid(Vec<T, L> v) {
+  return T(1) / (vexp<T, L>(-v) + T(1));
+}
+
+template <typename T>
+inline T sigmoid(T v) {
+  return T(1) / (std::exp(-v) + T(1));
+}
+
+// The end of every chunk: the clamp's zero derivative outside the grid range, the SiLU
+// plane and its derivative, the input gradient. Returns x - x: zero, or NaN where x is
+// NaN or infinite (the row loop handles those inputs afterwards).
+template <typename T, int L, bool kGrad, bool kFull>
+inline __attribute__((always_inline)) Vec<T, L> finish_chunk(
+    const Lanes<T, L, kFull>& lanes, Vec<T, L> xv, Vec<T, L> lo, Vec<T, L> hi, Vec<T, L> acc,
+    bool silu, T* block, const T* grad, T* grad_x, int64_t p, bool clamp, bool write_block) {
+  if (kGrad && clamp) acc = (xv < lo) | (xv > hi) ? Vec<T, L>{} : acc;  // d clamp / dx = 0
+  if (silu) {
+    const Vec<T, L> s = vsigmoid<T, L>(xv);
+    if (kGrad)  // silu'(x) = s (1 + x (1 - s)) with s = sigmoid(x)
+      acc += lanes.get(grad + p) * (s * (T(1) + xv * (T(1) - s)));
+    if (write_block) lanes.put(block + p, xv * s);
+  }
+  if (kGrad) lanes.put(grad_x + p, acc);
+  return xv - xv;
+}
+
+// One row of the block, or of its input gradient, for the inputs [p, p + L) (fewer at
+// the end of the row: `count`, through a padded copy). Planes are `in` apart.
+template <typename T, int L, int K, bool kGrad, bool kFull>
+inline __attribute__((always_inline)) Vec<T, L> uniform_chunk(
+    const UniformGrid<T>& g, const T* x, bool silu, T* block, const T* grad, T* grad_x,
+    int64_t p, int count, int64_t n, bool clamp, bool write_block) {
+  typedef Vec<T, L> V;
+  const int64_t in = g.in;
+  const Lanes<T, L, kFull> lanes{count};
+  auto get = [&](const T* src) __attribute__((always_inline)) { return lanes.get(src); };
+  auto put = [&](T* dst, V v) __attribute__((always_inline)) { lanes.put(dst, v); };
+  const V xv = get(x + p), lo = load<T, L>(&g.lo[p]), hi = load<T, L>(&g.hi[p]);
+  const V inv_h = load<T, L>(&g.inv_h[p]);
+  const V xc = clamp ? vmin<T, L>(vmax<T, L>(xv, lo), hi) : xv;
+  V pos = (xc - load<T, L>(&g.t0[p])) * inv_h;
+  pos = pos > T(0) ? pos : V{};  // also maps NaN to 0
+  pos = vmin<T, L>(pos, V{} + g.last);
+  const int64_t offset = silu ? 1 : 0;
+  V acc = {};
+  for (int64_t i = 0; i < n; ++i) {
+    const V d = pos - T(i + 0.5 * (K + 1));
+    T* plane = block + (offset + i) * in + p;
+    if (kGrad) acc += get(grad + (offset + i) * in + p) * cardinal_slope<T, L, K>(d);
+    if (write_block) put(plane, cardinal<T, L, K>(d));
+  }
+  if (kGrad) acc *= inv_h;
+  return finish_chunk<T, L, kGrad>(lanes, xv, lo, hi, acc, silu, block, grad, grad_x, p, clamp,
+                                   write_block);
+}
+
+// General grids (after update_grid, say): every B-spline of 16 neighbouring inputs by
+// the full Cox-de Boor recursion on vectors, level by level, from the knots stored
+// transposed (knot i of every input is contiguous) and the reciprocal knot differences
+// of each level, computed once per call. The recursion costs about k (G + k) fused
+// multiply-adds per input, a few per cent of the matrix product that follows. The
+// intervals are half-open [t_i, t_{i+1}) except the last, which is closed, as in the
+// local scheme (graphkan/functional/bspline.py).
+constexpr int64_t kMaxVectorKnots = 40;  // grids with more knots take the scalar scheme
+
+template <typename T>
+struct KnotGrid {
+  std::vector<T> knots, inv_left, inv_right, lo, hi;
+  int64_t in, padded, m;
+  int k;
+  KnotGrid(const T* grid, int64_t in_, int64_t m_, int k_)
+      : in(in_), padded((in_ + kMaxLanes - 1) / kMaxLanes * kMaxLanes), m(m_), k(k_) {
+    // Padding lanes get the knots 0, 1, 2, ...: finite differences, results unused.
+    knots.resize(m * padded);
+    for (int64_t i = 0; i < m; ++i)
+      for (int64_t p = 0; p < padded; ++p) knots[i * padded + p] = p < in ? grid[p * m + i] : T(i);
+    inv_left.assign((k + 1) * (m - 1) * padded, T(0));
+    inv_right.assign((k + 1) * (m - 1) * padded, T(0));
+    for (int level = 1; level <= k; ++level)
+      for (int64_t i = 0; i + level + 1 < m; ++i)
+        for (int64_t p = 0; p < padded; ++p) {
+          const int64_t at = (level * (m - 1) + i) * padded + p;
+          inv_left[at] = T(1) / (knot(i + level, p) - knot(i, p));
+          inv_right[at] = T(1) / (knot(i + level + 1, p) - knot(i + 1, p));
+        }
+    lo.resize(padded);
+    hi.resize(padded);
+    for (int64_t p = 0; p < padded; ++p) {
+      lo[p] = knot(k, p);  // the grid range, where clamping stops
+      hi[p] = knot(m - k - 1, p);
+    }
+  }
+  T knot(int64_t i, int64_t p) const { return knots[i * padded + p]; }
+  const T* level_left(int level, int64_t i) const {
+    return &inv_left[(level * (m - 1) + i) * padded];
+  }
+  const T* level_right(int level, int64_t i) const {
+    return &inv_right[(level * (m - 1) + i) * padded];
+  }
+};
+
+template <typename T, int L, bool kGrad, bool kFull>
+inline __attribute__((always_inline)) Vec<T, L> knot_chunk(
+    const KnotGrid<T>& g, const T* x, bool silu, T* block, const T* grad, T* grad_x,
+    int64_t p, int count, int64_t n, bool clamp, bool write_block) {
+  typedef Vec<T, L> V;
+  const int64_t in = g.in, m = g.m, stride = g.padded;
+  const int k = g.k;
+  const Lanes<T, L, kFull> lanes{count};
+  auto get = [&](const T* src) __attribute__((always_inline)) { return lanes.get(src); };
+  auto put = [&](T* dst, V v) __attribute__((always_inline)) { lanes.put(dst, v); };
+  auto knot = [&](int64_t i) __attribute__((always_inline)) {
+    return load<T, L>(&g.knots[i * stride + p]);
+  };
+  const V xv = get(x + p), lo = load<T, L>(&g.lo[p]), hi = load<T, L>(&g.hi[p]);
+  const V xc = clamp ? vmin<T, L>(vmax<T, L>(xv, lo), hi) : xv;
+  V b[kMaxVectorKnots], lower[kMaxVectorKnots];
+  // Order 0: the indicator of each interval (NaN fails every comparison: all zero).
+  // (Selecting with the comparison masks, `mask ? one : zero`, made GCC's AVX-512 code
+  // five times slower than its AVX2 code; the masks are -1/0 integers, converted here.)
+  V left = knot(0);
+  for (int64_t i = 0; i + 2 < m; ++i) {
+    const V right = knot(i + 1);
+    b[i] = -__builtin_convertvector((xc >= left) & (xc < right), V);
+    left = right;
+  }
+  b[m - 2] = -__builtin_convertvector((xc >= left) & (xc <= knot(m - 1)), V);  // closed
+  for (int level = 1; level <= k; ++level) {
+    if (kGrad && level == k)
+      for (int64_t i = 0; i + level < m; ++i) lower[i] = b[i];
+    for (int64_t i = 0; i + level + 1 < m; ++i) {
+      const V to_left = (xc - knot(i)) * load<T, L>(g.level_left(level, i) + p);
+      const V to_right = (knot(i + level + 1) - xc) * load<T, L>(g.level_right(level, i) + p);
+      b[i] = to_left * b[i] + to_right * b[i + 1];
+    }
+  }
+  const int64_t offset = silu ? 1 : 0;
+  V acc = {};
+  for (int64_t i = 0; i < n; ++i) {
+    if (kGrad) {  // B'_{i,k} = k (B_{i,k-1} / (t_{i+k} - t_i) - B_{i+1,k-1} / (t_{i+k+1} - t_{i+1}))
+      const V slope = T(k) * (lower[i] * load<T, L>(g.level_left(k, i) + p) -
+                              lower[i + 1] * load<T, L>(g.level_right(k, i) + p));
+      acc += get(grad + (offset + i) * in + p) * slope;
+    }
+    if (write_block) put(block + (offset + i) * in + p, b[i]);
+  }
+  return finish_chunk<T, L, kGrad>(lanes, xv, lo, hi, acc, silu, block, grad, grad_x, p, clamp,
+                                   write_block);
+}
+
+
+// ---------------------------------------------------------------------------------------
+// The other bases (graphkan/functional/bases.py has their torch reference and the maths):
+// Gaussian RBF on per-feature centres (grid (in, G)), Chebyshev T_0..T_{n-1} of tanh z
+// and Fourier cos(kz), sin(kz) (grid (in, 2) = [a, b], z = (2x - a - b) / (b - a)). Their
+// transcendental functions are vectorised here (exp by Cody-Waite reduction and a Taylor
+// polynomial, sin / cos by reduction modulo pi/2), within a few ulps of the C library's.
+enum BasisId { kBSpline = 0, kRbf = 1, kChebyshev = 2, kFourier = 3 };
 
 // sin and cos of every lane: v = q pi/2 + r, |r| <= pi/4, by a three-part pi/2 (accurate
 // for |v| up to about 1e5 in float32 and 1e9 in float64), then the quadrant q mod 4.
@@ -604,7 +618,7 @@ struct BasisGrid {
 
 template <typename T, int L, int B, bool kGrad, bool kFull>
 inline __attribute__((always_inline)) Vec<T, L> basis_chunk(
-    const BasisGrid<T>& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+    const BasisGrid<T>& g, const T* x, bool silu, T* block, const T* grad, T* grad_x,
     int64_t p, int count, int64_t n, bool clamp, bool write_block) {
   typedef Vec<T, L> V;
   const int64_t in = g.in;
@@ -614,7 +628,7 @@ inline __attribute__((always_inline)) Vec<T, L> basis_chunk(
   const V xv = get(x + p), lo = load<T, L>(&g.lo[p]), hi = load<T, L>(&g.hi[p]);
   const V scale = load<T, L>(&g.scale[p]);
   const V xc = clamp ? vmin<T, L>(vmax<T, L>(xv, lo), hi) : xv;
-  const int64_t offset = gate != nullptr ? 1 : 0;
+  const int64_t offset = silu ? 1 : 0;
   auto plane = [&](int64_t i) __attribute__((always_inline)) { return (offset + i) * in + p; };
   V acc = {};
   if constexpr (B == kRbf) {
@@ -672,7 +686,7 @@ inline __attribute__((always_inline)) Vec<T, L> basis_chunk(
       if (kGrad) acc *= scale;
     }
   }
-  return finish_chunk<T, L, kGrad>(lanes, xv, lo, hi, acc, gate, block, grad, grad_x, p, clamp,
+  return finish_chunk<T, L, kGrad>(lanes, xv, lo, hi, acc, silu, block, grad, grad_x, p, clamp,
                                    write_block);
 }
 
@@ -680,17 +694,17 @@ inline __attribute__((always_inline)) Vec<T, L> basis_chunk(
 // input by input, with the four non-zero cubics of each from their span, so that no lane
 // work is wasted. Same values as the vector path up to rounding.
 template <typename T, bool kGrad>
-void cubic_rows_narrow(const UniformGrid<T>& g, const T* x, const T* gate, T* block,
+void cubic_rows_narrow(const UniformGrid<T>& g, const T* x, bool silu, T* block,
                        const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n,
                        bool clamp, bool write_block) {
-  const int64_t in = g.in, offset = gate != nullptr ? 1 : 0, width = n + offset;
+  const int64_t in = g.in, offset = silu ? 1 : 0, width = n + offset;
   const T nan = std::numeric_limits<T>::quiet_NaN();
   for (int64_t r = begin; r < end; ++r) {
     T* br = block + r * width * in;
     const T* dr = kGrad ? grad + r * width * in : nullptr;
     for (int64_t p = 0; p < in; ++p) {
       const T xv = x[r * in + p];
-      const T s = gate != nullptr ? gate[r * in + p] : T(0);
+      const T s = silu ? sigmoid(xv) : T(0);
       T xc = xv;
       if (clamp) xc = xc < g.lo[p] ? g.lo[p] : (xc > g.hi[p] ? g.hi[p] : xc);
       T pos = (xc - g.t0[p]) * g.inv_h[p];
@@ -708,14 +722,14 @@ void cubic_rows_narrow(const UniformGrid<T>& g, const T* x, const T* gate, T* bl
           if (first + q >= 0 && first + q < n) acc += dr[(offset + first + q) * in + p] * slopes[q];
         acc *= g.inv_h[p];
         if (clamp && (xv < g.lo[p] || xv > g.hi[p])) acc = T(0);
-        if (gate != nullptr) acc += dr[p] * (s * (T(1) + xv * (T(1) - s)));
+        if (silu) acc += dr[p] * (s * (T(1) + xv * (T(1) - s)));
         grad_x[r * in + p] = std::isnan(xv) ? nan : acc;
       }
       if (write_block) {
         const T u2 = u * u, v2 = v * v;
         const T values[4] = {v2 * v * T(1.0 / 6.0), u2 * (T(0.5) * u - T(1)) + T(2.0 / 3.0),
                              v2 * (T(0.5) * v - T(1)) + T(2.0 / 3.0), u2 * u * T(1.0 / 6.0)};
-        if (gate != nullptr) br[p] = xv * s;
+        if (silu) br[p] = xv * s;
         for (int64_t i = 0; i < n; ++i) br[(offset + i) * in + p] = std::isnan(xv) ? nan : T(0);
         if (!std::isnan(xv))
           for (int q = 0; q < 4; ++q)
@@ -734,9 +748,9 @@ struct UniformChunk {
   static constexpr bool kUse512 = true;
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
-      const Grid& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x, int64_t p,
+      const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
       int count, int64_t n, bool clamp, bool write_block) {
-    return uniform_chunk<T, L, K, kGrad, kFull>(g, x, gate, block, grad, grad_x, p, count, n,
+    return uniform_chunk<T, L, K, kGrad, kFull>(g, x, silu, block, grad, grad_x, p, count, n,
                                                 clamp, write_block);
   }
 };
@@ -749,9 +763,9 @@ struct KnotChunk {
   static constexpr bool kUse512 = false;
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
-      const Grid& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x, int64_t p,
+      const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
       int count, int64_t n, bool clamp, bool write_block) {
-    return knot_chunk<T, L, kGrad, kFull>(g, x, gate, block, grad, grad_x, p, count, n, clamp,
+    return knot_chunk<T, L, kGrad, kFull>(g, x, silu, block, grad, grad_x, p, count, n, clamp,
                                           write_block);
   }
 };
@@ -765,32 +779,31 @@ struct BasisChunk {
   static constexpr bool kUse512 = false;
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
-      const Grid& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x, int64_t p,
+      const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
       int count, int64_t n, bool clamp, bool write_block) {
-    return basis_chunk<T, L, B, kGrad, kFull>(g, x, gate, block, grad, grad_x, p, count, n,
+    return basis_chunk<T, L, B, kGrad, kFull>(g, x, silu, block, grad, grad_x, p, count, n,
                                               clamp, write_block);
   }
 };
 
 template <typename T, int L, bool kGrad, typename Chunk>
 inline __attribute__((always_inline)) void chunk_rows(
-    const typename Chunk::Grid& g, const T* x, const T* gate, T* block, const T* grad,
+    const typename Chunk::Grid& g, const T* x, bool silu, T* block, const T* grad,
     T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
-  const int64_t in = g.in, width = n + (gate != nullptr ? 1 : 0);
-  const int64_t offset = gate != nullptr ? 1 : 0;
+  const int64_t in = g.in, width = n + (silu ? 1 : 0);
+  const int64_t offset = silu ? 1 : 0;
   for (int64_t r = begin; r < end; ++r) {
     const T* xr = x + r * in;
-    const T* gr = gate != nullptr ? gate + r * in : nullptr;
     T* br = block + r * width * in;
     const T* dr = kGrad ? grad + r * width * in : nullptr;
     T* out = kGrad ? grad_x + r * in : nullptr;
     int64_t p = 0;
     Vec<T, L> special = {};
     for (; p + L <= in; p += L)
-      special += Chunk::template run<kGrad, true>(g, xr, gr, br, dr, out, p, L, n, clamp,
+      special += Chunk::template run<kGrad, true>(g, xr, silu, br, dr, out, p, L, n, clamp,
                                                   write_block);
     if (p < in)
-      special += Chunk::template run<kGrad, false>(g, xr, gr, br, dr, out, p,
+      special += Chunk::template run<kGrad, false>(g, xr, silu, br, dr, out, p,
                                                    static_cast<int>(in - p), n, clamp, write_block);
     // NaN inputs: their spline features (and input gradients) are NaN, not zero. The sum
     // of x - x over the row is NaN only if some x is NaN or infinite, which keeps the
@@ -813,31 +826,31 @@ inline __attribute__((always_inline)) void chunk_rows(
 // machine. Vectors hold 64 bytes with AVX-512, else 32.
 template <template <typename, int, int> class Chunk, typename T, int K, bool kGrad>
 __attribute__((noinline)) void rows_baseline(
-    const typename Chunk<T, 16 / sizeof(T), K>::Grid& g, const T* x, const T* gate, T* block,
+    const typename Chunk<T, 16 / sizeof(T), K>::Grid& g, const T* x, bool silu, T* block,
     const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp,
     bool write_block) {
   chunk_rows<T, 16 / sizeof(T), kGrad, Chunk<T, 16 / sizeof(T), K>>(
-      g, x, gate, block, grad, grad_x, begin, end, n, clamp, write_block);
+      g, x, silu, block, grad, grad_x, begin, end, n, clamp, write_block);
 }
 
 #if defined(__x86_64__) && defined(__GNUC__)
 #define GRAPHKAN_X86 1
 template <template <typename, int, int> class Chunk, typename T, int K, bool kGrad>
 __attribute__((target("avx2,fma"), noinline)) void rows_avx2(
-    const typename Chunk<T, 32 / sizeof(T), K>::Grid& g, const T* x, const T* gate, T* block,
+    const typename Chunk<T, 32 / sizeof(T), K>::Grid& g, const T* x, bool silu, T* block,
     const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp,
     bool write_block) {
   chunk_rows<T, 32 / sizeof(T), kGrad, Chunk<T, 32 / sizeof(T), K>>(
-      g, x, gate, block, grad, grad_x, begin, end, n, clamp, write_block);
+      g, x, silu, block, grad, grad_x, begin, end, n, clamp, write_block);
 }
 
 template <template <typename, int, int> class Chunk, typename T, int K, bool kGrad>
 __attribute__((target("avx512f,avx512vl,avx512dq,avx2,fma"), noinline)) void rows_avx512(
-    const typename Chunk<T, 64 / sizeof(T), K>::Grid& g, const T* x, const T* gate, T* block,
+    const typename Chunk<T, 64 / sizeof(T), K>::Grid& g, const T* x, bool silu, T* block,
     const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp,
     bool write_block) {
   chunk_rows<T, 64 / sizeof(T), kGrad, Chunk<T, 64 / sizeof(T), K>>(
-      g, x, gate, block, grad, grad_x, begin, end, n, clamp, write_block);
+      g, x, silu, block, grad, grad_x, begin, end, n, clamp, write_block);
 }
 
 int supported_isa() {  // 2: AVX-512, 1: AVX2 + FMA, 0: baseline
@@ -862,32 +875,32 @@ int isa_level() {
 
 // The best vector variant of the CPU (or the one set_isa chose) for a policy.
 template <template <typename, int, int> class Chunk, typename T, int K, bool kGrad, typename Grid>
-void vector_rows(const Grid& g, const T* x, const T* gate, T* block, const T* grad, T* grad_x,
+void vector_rows(const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x,
                  int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
 #ifdef GRAPHKAN_X86
   const int level = isa_level();
   if (level == 2 && Chunk<T, 64 / sizeof(T), K>::kUse512)
-    return rows_avx512<Chunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+    return rows_avx512<Chunk, T, K, kGrad>(g, x, silu, block, grad, grad_x, begin, end, n, clamp,
                                            write_block);
   if (level == 2)  // a CPU with AVX-512 also runs the AVX2 variant
-    return rows_avx2<Chunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+    return rows_avx2<Chunk, T, K, kGrad>(g, x, silu, block, grad, grad_x, begin, end, n, clamp,
                                          write_block);
   if (level == 1)
-    return rows_avx2<Chunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+    return rows_avx2<Chunk, T, K, kGrad>(g, x, silu, block, grad, grad_x, begin, end, n, clamp,
                                          write_block);
 #endif
-  rows_baseline<Chunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+  rows_baseline<Chunk, T, K, kGrad>(g, x, silu, block, grad, grad_x, begin, end, n, clamp,
                                     write_block);
 }
 
 template <typename T, int K, bool kGrad>
-void uniform_dispatch_order(const UniformGrid<T>& g, const T* x, const T* gate, T* block,
+void uniform_dispatch_order(const UniformGrid<T>& g, const T* x, bool silu, T* block,
                             const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n,
                             bool clamp, bool write_block) {
   if (K == 3 && g.in < 8)
-    return cubic_rows_narrow<T, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+    return cubic_rows_narrow<T, kGrad>(g, x, silu, block, grad, grad_x, begin, end, n, clamp,
                                        write_block);
-  vector_rows<UniformChunk, T, K, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n, clamp,
+  vector_rows<UniformChunk, T, K, kGrad>(g, x, silu, block, grad, grad_x, begin, end, n, clamp,
                                          write_block);
 }
 
@@ -899,34 +912,34 @@ inline bool has_uniform_path(bool uniform, int k) { return uniform && k >= 2 && 
 inline bool has_knot_path(int64_t m, int k) { return k >= 1 && m <= kMaxVectorKnots; }
 
 template <typename T, bool kGrad>
-void uniform_dispatch(const UniformGrid<T>& g, int k, const T* x, const T* gate, T* block,
+void uniform_dispatch(const UniformGrid<T>& g, int k, const T* x, bool silu, T* block,
                       const T* grad, T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp,
                       bool write_block) {
   switch (k) {
     case 2:
-      return uniform_dispatch_order<T, 2, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
+      return uniform_dispatch_order<T, 2, kGrad>(g, x, silu, block, grad, grad_x, begin, end, n,
                                                  clamp, write_block);
     case 3:
-      return uniform_dispatch_order<T, 3, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
+      return uniform_dispatch_order<T, 3, kGrad>(g, x, silu, block, grad, grad_x, begin, end, n,
                                                  clamp, write_block);
     default:
-      return uniform_dispatch_order<T, 4, kGrad>(g, x, gate, block, grad, grad_x, begin, end, n,
+      return uniform_dispatch_order<T, 4, kGrad>(g, x, silu, block, grad, grad_x, begin, end, n,
                                                  clamp, write_block);
   }
 }
 
 // The block of rows [begin, end) by the general scheme (any order, any grid).
 template <typename T>
-void generic_features(const T* x, const T* grid, const T* gate, T* out, int64_t begin,
+void generic_features(const T* x, const T* grid, bool silu, T* out, int64_t begin,
                       int64_t end, int64_t in, int64_t m, int k, bool uniform, bool clamp) {
   const int64_t n = m - k - 1;
-  const int64_t offset = gate != nullptr ? 1 : 0;
+  const int64_t offset = silu ? 1 : 0;
   const int64_t width = n + offset;
   T values[kMaxOrder + 1];
   for (int64_t r = begin; r < end; ++r) {
     T* row = out + r * width * in;
-    if (gate != nullptr)
-      for (int64_t p = 0; p < in; ++p) row[p] = x[r * in + p] * gate[r * in + p];
+    if (silu)
+      for (int64_t p = 0; p < in; ++p) row[p] = x[r * in + p] * sigmoid(x[r * in + p]);
     T* planes = row + offset * in;
     std::fill(planes, planes + n * in, T(0));
     for (int64_t p = 0; p < in; ++p) {
@@ -948,11 +961,11 @@ void generic_features(const T* x, const T* grid, const T* gate, T* out, int64_t 
 }
 
 template <typename T>
-void generic_grad_x(const T* x, const T* grid, const T* grad, const T* gate, T* out,
+void generic_grad_x(const T* x, const T* grid, const T* grad, bool silu, T* out,
                     int64_t begin, int64_t end, int64_t in, int64_t m, int k, bool uniform,
                     bool clamp) {
   const int64_t n = m - k - 1;
-  const int64_t offset = gate != nullptr ? 1 : 0;
+  const int64_t offset = silu ? 1 : 0;
   const int64_t width = n + offset;
   T values[kMaxOrder + 1], derivs[kMaxOrder + 1];
   for (int64_t r = begin; r < end; ++r) {
@@ -962,8 +975,8 @@ void generic_grad_x(const T* x, const T* grid, const T* grad, const T* gate, T* 
       const T* t = grid + p * m;
       const T xv = x[r * in + p];
       T acc = T(0);
-      if (gate != nullptr) {
-        const T s = gate[r * in + p];
+      if (silu) {
+        const T s = sigmoid(xv);
         acc = row[p] * (s * (T(1) + xv * (T(1) - s)));
       }
       if (std::isnan(xv)) {
@@ -987,80 +1000,80 @@ void generic_grad_x(const T* x, const T* grid, const T* grad, const T* gate, T* 
 // Rows of the block (kGrad false) or of the input gradient for a basis other than
 // B-splines: one vector scheme for every grid.
 template <typename T, bool kGrad>
-void basis_rows(int basis, const T* grid, const T* x, const T* gate, T* block, const T* grad,
+void basis_rows(int basis, const T* grid, const T* x, bool silu, T* block, const T* grad,
                 T* grad_x, int64_t rows, int64_t in, int64_t m, int64_t n, bool clamp,
                 bool write_block) {
   const BasisGrid<T> g(grid, in, m, n, basis);
   at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
     switch (basis) {
       case kRbf:
-        return vector_rows<BasisChunk, T, kRbf, kGrad>(g, x, gate, block, grad, grad_x, begin,
+        return vector_rows<BasisChunk, T, kRbf, kGrad>(g, x, silu, block, grad, grad_x, begin,
                                                         end, n, clamp, write_block);
       case kChebyshev:
-        return vector_rows<BasisChunk, T, kChebyshev, kGrad>(g, x, gate, block, grad, grad_x,
+        return vector_rows<BasisChunk, T, kChebyshev, kGrad>(g, x, silu, block, grad, grad_x,
                                                               begin, end, n, clamp, write_block);
       default:
-        return vector_rows<BasisChunk, T, kFourier, kGrad>(g, x, gate, block, grad, grad_x,
+        return vector_rows<BasisChunk, T, kFourier, kGrad>(g, x, silu, block, grad, grad_x,
                                                             begin, end, n, clamp, write_block);
     }
   });
 }
 
 template <typename T>
-void features_impl(const T* x, const T* grid, const T* gate, T* out, int64_t rows, int64_t in,
+void features_impl(const T* x, const T* grid, bool silu, T* out, int64_t rows, int64_t in,
                    int64_t m, int k, bool uniform, bool clamp, int basis, int64_t num_bases) {
   if (basis != kBSpline)
-    return basis_rows<T, false>(basis, grid, x, gate, out, nullptr, nullptr, rows, in, m,
+    return basis_rows<T, false>(basis, grid, x, silu, out, nullptr, nullptr, rows, in, m,
                                 num_bases, clamp, true);
   const int64_t n = m - k - 1;
   if (has_uniform_path(uniform, k)) {
     const UniformGrid<T> g(grid, in, m, k);
     at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
-      uniform_dispatch<T, false>(g, k, x, gate, out, nullptr, nullptr, begin, end, n, clamp, true);
+      uniform_dispatch<T, false>(g, k, x, silu, out, nullptr, nullptr, begin, end, n, clamp, true);
     });
     return;
   }
   if (has_knot_path(m, k)) {
     const KnotGrid<T> g(grid, in, m, k);
     at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
-      vector_rows<KnotChunk, T, 0, false>(g, x, gate, out, nullptr, nullptr, begin, end, n, clamp,
+      vector_rows<KnotChunk, T, 0, false>(g, x, silu, out, nullptr, nullptr, begin, end, n, clamp,
                                           true);
     });
     return;
   }
   at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
-    generic_features<T>(x, grid, gate, out, begin, end, in, m, k, uniform, clamp);
+    generic_features<T>(x, grid, silu, out, begin, end, in, m, k, uniform, clamp);
   });
 }
 
 // The input gradient; with write_block, the block then overwrites `grad` row by row.
 template <typename T>
-void grad_x_impl(const T* x, const T* grid, T* grad, const T* gate, T* out, int64_t rows,
+void grad_x_impl(const T* x, const T* grid, T* grad, bool silu, T* out, int64_t rows,
                  int64_t in, int64_t m, int k, bool uniform, bool clamp, bool write_block,
                  int basis, int64_t num_bases) {
   if (basis != kBSpline)
-    return basis_rows<T, true>(basis, grid, x, gate, grad, grad, out, rows, in, m, num_bases,
+    return basis_rows<T, true>(basis, grid, x, silu, grad, grad, out, rows, in, m, num_bases,
                                clamp, write_block);
   const int64_t n = m - k - 1;
   if (has_uniform_path(uniform, k)) {
     const UniformGrid<T> g(grid, in, m, k);
     at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
-      uniform_dispatch<T, true>(g, k, x, gate, grad, grad, out, begin, end, n, clamp, write_block);
+      uniform_dispatch<T, true>(g, k, x, silu, grad, grad, out, begin, end, n, clamp, write_block);
     });
     return;
   }
   if (has_knot_path(m, k)) {
     const KnotGrid<T> g(grid, in, m, k);
     at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
-      vector_rows<KnotChunk, T, 0, true>(g, x, gate, grad, grad, out, begin, end, n, clamp,
+      vector_rows<KnotChunk, T, 0, true>(g, x, silu, grad, grad, out, begin, end, n, clamp,
                                          write_block);
     });
     return;
   }
   at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
-    generic_grad_x<T>(x, grid, grad, gate, out, begin, end, in, m, k, uniform, clamp);
+    generic_grad_x<T>(x, grid, grad, silu, out, begin, end, in, m, k, uniform, clamp);
     if (write_block)
-      generic_features<T>(x, grid, gate, grad, begin, end, in, m, k, uniform, clamp);
+      generic_features<T>(x, grid, silu, grad, begin, end, in, m, k, uniform, clamp);
   });
 }
 
@@ -1129,13 +1142,6 @@ void check(const torch::Tensor& x, const torch::Tensor& grid, const Options& o) 
   TORCH_CHECK(grid.size(1) >= order + 2, "kan_features: too few knots");
 }
 
-// gate: sigmoid(x) (rows, in) for a leading SiLU plane x * sigmoid(x), or undefined for none.
-void check_gate(const torch::Tensor& x, const torch::Tensor& gate) {
-  TORCH_CHECK(!gate.defined() || (gate.sizes() == x.sizes() && gate.is_contiguous() &&
-                                  gate.scalar_type() == x.scalar_type()),
-              "kan_features: gate must match x");
-}
-
 // Functions per input: G + k B-splines, or the num_bases of another basis.
 int64_t functions(const Options& o, int64_t m) {
   return o.basis == kBSpline ? m - o.order - 1 : o.num_bases;
@@ -1146,14 +1152,13 @@ T* data_or_null(const torch::Tensor& t) {
   return t.defined() ? t.data_ptr<T>() : nullptr;
 }
 
-// The block of x: written into `out` (a contiguous (rows, width * in) buffer) when it is
-// defined, else into a new tensor.
-torch::Tensor features_into(const torch::Tensor& x, const torch::Tensor& grid,
-                            const torch::Tensor& gate, const Options& o, torch::Tensor out) {
+// The block of x (with a leading SiLU plane x * sigmoid(x) when `silu`): written into
+// `out` (a contiguous (rows, width * in) buffer) when it is defined, else a new tensor.
+torch::Tensor features_into(const torch::Tensor& x, const torch::Tensor& grid, bool silu,
+                            const Options& o, torch::Tensor out) {
   check(x, grid, o);
-  check_gate(x, gate);
   const int64_t rows = x.size(0), in = x.size(1), m = grid.size(1);
-  const int64_t width = functions(o, m) + (gate.defined() ? 1 : 0);
+  const int64_t width = functions(o, m) + (silu ? 1 : 0);
   if (!out.defined()) {
     out = torch::empty({rows, width * in}, x.options());
   } else {
@@ -1163,28 +1168,28 @@ torch::Tensor features_into(const torch::Tensor& x, const torch::Tensor& grid,
   }
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "kan_features", [&] {
     features_impl<scalar_t>(x.data_ptr<scalar_t>(), grid.data_ptr<scalar_t>(),
-                            data_or_null<scalar_t>(gate), out.data_ptr<scalar_t>(), rows, in, m,
+                            silu, out.data_ptr<scalar_t>(), rows, in, m,
                             static_cast<int>(o.order), o.uniform, o.clamp,
                             static_cast<int>(o.basis), o.num_bases);
   });
   return out;
 }
 
-// d loss / d x from d loss / d block; with o.write_block, `grad` is overwritten by the block.
+// d loss / d x from d loss / d block, into `out` (contiguous, like x) when it is defined,
+// else a new tensor; with o.write_block, `grad` is overwritten by the block.
 torch::Tensor features_grad_x(const torch::Tensor& x, const torch::Tensor& grid,
-                              const torch::Tensor& grad, const torch::Tensor& gate,
-                              const Options& o) {
+                              const torch::Tensor& grad, bool silu, const Options& o,
+                              torch::Tensor out = torch::Tensor()) {
   check(x, grid, o);
-  check_gate(x, gate);
   const int64_t rows = x.size(0), in = x.size(1), m = grid.size(1);
-  const int64_t width = functions(o, m) + (gate.defined() ? 1 : 0);
+  const int64_t width = functions(o, m) + (silu ? 1 : 0);
   TORCH_CHECK(grad.is_contiguous() && grad.numel() == rows * in * width &&
                   grad.scalar_type() == x.scalar_type(),
               "kan_features_grad_x: grad of shape (rows, width * in) expected");
-  auto out = torch::empty_like(x);
+  if (!out.defined()) out = torch::empty_like(x);
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "kan_features_grad_x", [&] {
     grad_x_impl<scalar_t>(x.data_ptr<scalar_t>(), grid.data_ptr<scalar_t>(),
-                          grad.data_ptr<scalar_t>(), data_or_null<scalar_t>(gate),
+                          grad.data_ptr<scalar_t>(), silu,
                           out.data_ptr<scalar_t>(), rows, in, m, static_cast<int>(o.order),
                           o.uniform, o.clamp, o.write_block, static_cast<int>(o.basis),
                           o.num_bases);
@@ -1294,10 +1299,6 @@ torch::Tensor defined_or_undefined(const std::optional<torch::Tensor>& t) {
   return t.has_value() ? *t : torch::Tensor();
 }
 
-torch::Tensor narrow_rows(const torch::Tensor& t, int64_t start, int64_t count) {
-  return t.defined() ? t.narrow(0, start, count) : t;
-}
-
 // ---------------------------------------------------------------------------------------
 // The operators (registered below as graphkan::<name>; torch.compile sees their fake
 // versions in graphkan/_kernels/__init__.py).
@@ -1312,21 +1313,20 @@ torch::Tensor kan_linear_forward(const torch::Tensor& x_in, const torch::Tensor&
   const Options o = Options::unpack(options);
   const torch::Tensor x = x_in.contiguous(), base = defined_or_undefined(base_in);
   const torch::Tensor weight = packed_weight(base, spline.contiguous(), defined_or_undefined(scaler));
-  const torch::Tensor gate = base.defined() ? torch::sigmoid(x) : torch::Tensor();
+  const bool silu = base.defined();
   const int64_t rows = x.size(0), cols = weight.size(1);
   const int64_t tile = tile_rows(rows, cols, o);
   torch::Tensor buffer = scratch(workspace.block, tile, cols, x.options());
   const torch::Tensor weight_t = weight.t();
   if (rows <= tile) {
-    torch::Tensor block = features_into(x, grid, gate, o, buffer.narrow(0, 0, rows));
+    torch::Tensor block = features_into(x, grid, silu, o, buffer.narrow(0, 0, rows));
     return bias.has_value() ? torch::addmm(*bias, block, weight_t) : torch::mm(block, weight_t);
   }
   torch::Tensor out = torch::empty({rows, weight.size(0)}, x.options());
   for (int64_t start = 0; start < rows; start += tile) {
     const int64_t count = std::min(tile, rows - start);
-    torch::Tensor block = features_into(x.narrow(0, start, count), grid,
-                                        narrow_rows(gate, start, count), o,
-                                        buffer.narrow(0, 0, count));
+    torch::Tensor block =
+        features_into(x.narrow(0, start, count), grid, silu, o, buffer.narrow(0, 0, count));
     torch::Tensor target = out.narrow(0, start, count);
     if (bias.has_value())
       torch::addmm_out(target, *bias, block, weight_t);
@@ -1352,29 +1352,24 @@ kan_linear_backward(const torch::Tensor& grad_out_in, const torch::Tensor& x_in,
   const bool need_weight = o.need_base || o.need_spline || o.need_scaler;
   if (!o.need_x && !need_weight) return {empty, empty, empty, empty, grad_bias};
   torch::Tensor weight = packed_weight(base, spline, scaler);
-  const torch::Tensor gate = base.defined() ? torch::sigmoid(x) : torch::Tensor();
+  const bool silu = base.defined();
   const int64_t rows = x.size(0), cols = weight.size(1);
   const int64_t tile = tile_rows(rows, cols, o);
   torch::Tensor buffer = scratch(workspace.block, tile, cols, x.options());
-  torch::Tensor grad_x = o.need_x && rows > tile ? torch::empty_like(x) : empty;
+  torch::Tensor grad_x = o.need_x ? torch::empty_like(x) : empty;
   torch::Tensor grad_weight;
   o.write_block = need_weight;  // the input-gradient pass leaves the block for dW
   for (int64_t start = 0; start < std::max<int64_t>(rows, 1); start += tile) {
     const int64_t count = std::min(tile, rows - start);
     const torch::Tensor x_tile = x.narrow(0, start, count);
-    const torch::Tensor gate_tile = narrow_rows(gate, start, count);
     const torch::Tensor grad_tile = grad_out.narrow(0, start, count);
     torch::Tensor block = buffer.narrow(0, 0, count);
     if (o.need_x) {
       // One pass reads dL/dblock for the input gradient and writes the block over it.
       torch::mm_out(block, grad_tile, weight);
-      torch::Tensor grad_x_tile = features_grad_x(x_tile, grid, block, gate_tile, o);
-      if (rows <= tile)
-        grad_x = grad_x_tile;
-      else
-        grad_x.narrow(0, start, count).copy_(grad_x_tile);
+      features_grad_x(x_tile, grid, block, silu, o, grad_x.narrow(0, start, count));
     } else {
-      features_into(x_tile, grid, gate_tile, o, block);
+      features_into(x_tile, grid, silu, o, block);
     }
     if (need_weight) {
       if (!grad_weight.defined())
@@ -1391,17 +1386,15 @@ kan_linear_backward(const torch::Tensor& grad_out_in, const torch::Tensor& x_in,
 }
 
 // The two passes on their own, for the tests (against the torch reference).
-torch::Tensor kan_features(const torch::Tensor& x, const torch::Tensor& grid,
-                           const std::optional<torch::Tensor>& gate, c10::IntArrayRef options) {
-  return features_into(x, grid, defined_or_undefined(gate), Options::unpack(options),
-                       torch::Tensor());
+torch::Tensor kan_features(const torch::Tensor& x, const torch::Tensor& grid, bool silu,
+                           c10::IntArrayRef options) {
+  return features_into(x, grid, silu, Options::unpack(options), torch::Tensor());
 }
 
 torch::Tensor kan_features_grad_x(const torch::Tensor& x, const torch::Tensor& grid,
                                   const torch::Tensor& grad,
-                                  const std::optional<torch::Tensor>& gate,
-                                  c10::IntArrayRef options) {
-  return features_grad_x(x, grid, grad, defined_or_undefined(gate), Options::unpack(options));
+                                  bool silu, c10::IntArrayRef options) {
+  return features_grad_x(x, grid, grad, silu, Options::unpack(options));
 }
 
 void release_workspace() { workspace = Workspace(); }
@@ -1445,8 +1438,8 @@ TORCH_LIBRARY(graphkan, m) {
   m.def("kan_linear_backward(Tensor grad_out, Tensor x, Tensor grid, Tensor? base_weight, "
         "Tensor spline_weight, Tensor? spline_scaler, int[] options) "
         "-> (Tensor, Tensor, Tensor, Tensor, Tensor)");
-  m.def("kan_features(Tensor x, Tensor grid, Tensor? gate, int[] options) -> Tensor");
-  m.def("kan_features_grad_x(Tensor x, Tensor grid, Tensor(a!) grad, Tensor? gate, "
+  m.def("kan_features(Tensor x, Tensor grid, bool silu, int[] options) -> Tensor");
+  m.def("kan_features_grad_x(Tensor x, Tensor grid, Tensor(a!) grad, bool silu, "
         "int[] options) -> Tensor");
   m.def("release_workspace() -> ()", &release_workspace);
   m.def("workspace_bytes() -> int", &workspace_bytes);
