@@ -17,6 +17,7 @@ A failed compile (no compiler, say) never fails the install: it leaves the JIT f
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
 import os
@@ -31,8 +32,9 @@ _PACKAGE = "graphkan._kernels"
 INFO = "_kan_features.json"  # what the library was built for (graphkan._kernels.build_info)
 
 
+@functools.cache
 def _kernels_module():
-    """graphkan/_kernels/__init__.py on its own (importing the package would import
+    """graphkan/_kernels/__init__.py on its own, loaded once (importing the package would import
     torch_geometric, which the build environment need not have)."""
     spec = importlib.util.spec_from_file_location("_graphkan_kernels", KERNELS / "__init__.py")
     module = importlib.util.module_from_spec(spec)
@@ -73,13 +75,13 @@ def _kernel_build() -> dict[str, object]:
             if (built.parent / INFO).is_file():
                 _write_info(package)
 
-    flags = _kernels_module()
+    kernels = _kernels_module()
     extension = CppExtension(
         f"{_PACKAGE}._kan_features",
         [str((KERNELS / "kan_features.cpp").relative_to(ROOT))],
         # The JIT build's flags (graphkan/_kernels/__init__.py), without debug symbols.
-        extra_compile_args=[*flags.COMPILE_FLAGS, "-g0"],
-        extra_link_args=list(flags.LINK_FLAGS),
+        extra_compile_args=[*kernels.COMPILE_FLAGS, "-g0"],
+        extra_link_args=list(kernels.LINK_FLAGS),
         optional=True,  # no library (a failed build) is not an error: JIT on first use
     )
     return {"ext_modules": [extension], "cmdclass": {"build_ext": BuildKernels}}

@@ -361,7 +361,7 @@ def peak_memory_bytes(step: Callable[[], Any]) -> int:
     current = peak = 0
     for _, event in allocations:
         if event.alloc_size > 0:
-            live[event.ptr] = live.get(event.ptr, 0) + event.alloc_size
+            live[event.ptr] = event.alloc_size
             current += event.alloc_size
             peak = max(peak, current)
         else:

@@ -85,7 +85,7 @@ def test_a_prebuilt_library_is_used_only_for_this_torch_and_this_source(tmp_path
         ("torch", "0.0.1"),  # another torch: its C++ symbols differ
         ("cxx11_abi", not info["cxx11_abi"]),
         ("source_sha256", "0" * 64),  # kan_features.cpp edited since (editable install)
-        ("flags", ["-O3"]),  # built with other flags (before OpenMP was on, say)
+        ("flags", {"compile": ["-O3"], "link": []}),  # other flags (before OpenMP, say)
     ]:
         _install_like(tmp_path, {**info, key: other})
         assert _kernels._prebuilt_library(tmp_path) is None, key

@@ -93,7 +93,7 @@ def build_info() -> dict[str, object]:
         "torch": torch.__version__,
         "cxx11_abi": bool(torch._C._GLIBCXX_USE_CXX11_ABI),
         "source_sha256": _source_hash(),
-        "flags": list(COMPILE_FLAGS + LINK_FLAGS),
+        "flags": {"compile": list(COMPILE_FLAGS), "link": list(LINK_FLAGS)},
     }
 
 

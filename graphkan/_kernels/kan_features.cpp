@@ -790,8 +790,7 @@ template <typename T, int L, bool kGrad, typename Chunk>
 inline __attribute__((always_inline)) void chunk_rows(
     const typename Chunk::Grid& g, const T* x, bool silu, T* block, const T* grad,
     T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
-  const int64_t in = g.in, width = n + (silu ? 1 : 0);
-  const int64_t offset = silu ? 1 : 0;
+  const int64_t in = g.in, offset = silu ? 1 : 0, width = n + offset;
   for (int64_t r = begin; r < end; ++r) {
     const T* xr = x + r * in;
     T* br = block + r * width * in;
