@@ -140,7 +140,7 @@ def test_uniform_fast_path_equals_scipy(rows, in_features, grid_size, seed, orde
 
 @settings(max_examples=40, deadline=None)
 @given(
-    rows=st.integers(1, 5),
+    rows=st.integers(1, 21),  # the knot path takes rows in groups of eight: several groups
     in_features=st.integers(1, 33),
     grid_size=st.integers(1, 12),
     order=st.integers(1, 4),
@@ -163,24 +163,41 @@ def test_knot_vector_path_equals_scipy(rows, in_features, grid_size, order, seed
             np.testing.assert_allclose(planes[:, i, p], np.nan_to_num(spline), atol=1e-12)
 
 
-def test_non_finite_inputs_in_full_and_partial_groups():
-    grid = make_grid(19, 5, 3, (-1.0, 1.0))
-    x = torch.rand(3, 19) * 2 - 1
-    x[0, 2] = float("nan")  # in a full group of eight
-    x[1, 17] = float("nan")  # in the partial group at the end of the row
-    x[2, 5] = float("inf")
-    x[2, 6] = -float("inf")
-    block = kernel_features(x, grid, 3, True, True, False).view(3, -1, 19)
-    expected = _kan_function.features(x, grid, 3, True, True, False).view(3, -1, 19)
+@pytest.mark.parametrize("order", [1, 3])
+@pytest.mark.parametrize("uniform", [True, False])
+def test_non_finite_inputs_in_full_and_partial_groups(uniform, order):
+    # Rows 0-2 and 9-11: the knot path (uniform=False, and order 1) takes rows in groups of
+    # eight, so rows 9-11 are in the second group, at other positions than in the first.
+    grid = make_grid(19, 5, order, (-1.0, 1.0))
+    if not uniform:
+        grid = (grid + 0.1 * torch.rand(grid.shape, generator=torch.Generator().manual_seed(1)))
+        grid = grid.sort(dim=1).values
+    # Infinite inputs only on the uniform path: there every B-spline is exactly 0 at +-inf,
+    # while the Cox-de Boor recursion (the knot path and the torch scheme alike) meets
+    # inf * 0 and gives NaN features, which the layer's output row shows either way.
+    closed_form = uniform and order == 3
+    x = torch.rand(12, 19) * 2 - 1
+    for row in (0, 9):
+        x[row, 2] = float("nan")  # in a full chunk of eight inputs
+        x[row + 1, 17] = float("nan")  # in the partial chunk at the end of the row
+        if closed_form:
+            x[row + 2, 5] = float("inf")
+            x[row + 2, 6] = -float("inf")
+    block = kernel_features(x, grid, order, uniform, True, False).view(12, -1, 19)
+    expected = _kan_function.features(x, grid, order, uniform, True, False).view(12, -1, 19)
     nan = torch.isnan(x).unsqueeze(1).expand_as(block)
     torch.testing.assert_close(block[~nan], expected[~nan], equal_nan=True)  # silu(-inf) = nan
-    # A NaN input poisons its features on both paths (the kernels: every spline plane).
-    assert torch.isnan(block[0, 1:, 2]).all() and torch.isnan(block[1, 1:, 17]).all()
-    assert torch.isnan(expected[0, 1:, 2]).any() and torch.isnan(expected[1, 1:, 17]).any()
-    assert (block[2, 1:, 5:7] == 0).all()  # beyond the grid every spline vanishes
+    for row in (0, 9):
+        # A NaN input poisons its features on both paths (the kernels: every spline plane).
+        assert torch.isnan(block[row, 1:, 2]).all() and torch.isnan(block[row + 1, 1:, 17]).all()
+        assert torch.isnan(expected[row, 1:, 2]).any()
+        assert torch.isnan(expected[row + 1, 1:, 17]).any()
+        if closed_form:
+            assert (block[row + 2, 1:, 5:7] == 0).all()  # beyond the grid, splines vanish
+    assert not torch.isnan(block[3:9, 1:]).any()  # the rows between are untouched
     finite = torch.isfinite(x)
     grad = torch.randn(block.shape)
-    grad_x, _ = kernel_grad_x(x, grid, grad.view(3, -1), 3, True, True, False)
+    grad_x, _ = kernel_grad_x(x, grid, grad.view(12, -1), order, uniform, True, False)
     assert torch.isnan(grad_x[~torch.isfinite(x) & torch.isnan(x)]).all()
     assert torch.isfinite(grad_x[finite]).all()
 

@@ -10,6 +10,7 @@
 #include <torch/all.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <cstddef>
@@ -17,6 +18,7 @@
 #include <optional>
 #include <string>
 #include <tuple>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -443,18 +445,25 @@ inline __attribute__((always_inline)) Vec<T, L> uniform_chunk(
                                    write_block);
 }
 
-// General grids (after update_grid, say): every B-spline of 16 neighbouring inputs by
-// the full Cox-de Boor recursion on vectors, level by level, from the knots stored
-// transposed (knot i of every input is contiguous) and the reciprocal knot differences
-// of each level, computed once per call. The recursion costs about k (G + k) fused
-// multiply-adds per input, a few per cent of the matrix product that follows. The
-// intervals are half-open [t_i, t_{i+1}) except the last, which is closed, as in the
+// General grids (after update_grid, say): every B-spline of 8 (AVX2) neighbouring inputs
+// by the full Cox-de Boor recursion on vectors, level by level, from the knots stored
+// transposed (knot i of every input is contiguous) and one table of reciprocal knot
+// differences per level, computed once per call. Written with the weights
+//   w_{l,i} = (x - t_i) / (t_{i+l} - t_i),
+// the right-hand factor of level l is (t_{i+l+1} - x) / (t_{i+l+1} - t_{i+1}) = 1 - w_{l,i+1},
+// so each update is B_i <- w_i B_i + (1 - w_{i+1}) B_{i+1}: one table load, one product
+// and two fused multiply-adds, with the differences x - t_i computed once for all levels;
+// order 1 is the hat max(0, min(w_{1,i}, 1 - w_{1,i+1})) without the indicators of order 0.
+// Rows go in groups (KnotChunk::kRowGroup) so that the tables, (k + 1) m values per input,
+// are read from L1. Together these made the backward pass 0.83-0.95x the time of the
+// two-table recursion row by row (128 x 240 inputs, G = 5, orders 1-4, AMD EPYC, AVX2).
+// The intervals are half-open [t_i, t_{i+1}) except the last, which is closed, as in the
 // local scheme (graphkan/functional/bspline.py).
 constexpr int64_t kMaxVectorKnots = 40;  // grids with more knots take the scalar scheme
 
 template <typename T>
 struct KnotGrid {
-  std::vector<T> knots, inv_left, inv_right, lo, hi;
+  std::vector<T> knots, inverse, lo, hi;
   int64_t in, padded, m;
   int k;
   KnotGrid(const T* grid, int64_t in_, int64_t m_, int k_)
@@ -463,15 +472,13 @@ struct KnotGrid {
     knots.resize(m * padded);
     for (int64_t i = 0; i < m; ++i)
       for (int64_t p = 0; p < padded; ++p) knots[i * padded + p] = p < in ? grid[p * m + i] : T(i);
-    inv_left.assign((k + 1) * (m - 1) * padded, T(0));
-    inv_right.assign((k + 1) * (m - 1) * padded, T(0));
+    // 1 / (t_{i+l} - t_i) for l = 1..k and i + l < m (the grid's knots strictly increase).
+    inverse.assign(k * m * padded, T(0));
     for (int level = 1; level <= k; ++level)
-      for (int64_t i = 0; i + level + 1 < m; ++i)
-        for (int64_t p = 0; p < padded; ++p) {
-          const int64_t at = (level * (m - 1) + i) * padded + p;
-          inv_left[at] = T(1) / (knot(i + level, p) - knot(i, p));
-          inv_right[at] = T(1) / (knot(i + level + 1, p) - knot(i + 1, p));
-        }
+      for (int64_t i = 0; i + level < m; ++i)
+        for (int64_t p = 0; p < padded; ++p)
+          inverse[((level - 1) * m + i) * padded + p] =
+              T(1) / (knot(i + level, p) - knot(i, p));
     lo.resize(padded);
     hi.resize(padded);
     for (int64_t p = 0; p < padded; ++p) {
@@ -480,11 +487,8 @@ struct KnotGrid {
     }
   }
   T knot(int64_t i, int64_t p) const { return knots[i * padded + p]; }
-  const T* level_left(int level, int64_t i) const {
-    return &inv_left[(level * (m - 1) + i) * padded];
-  }
-  const T* level_right(int level, int64_t i) const {
-    return &inv_right[(level * (m - 1) + i) * padded];
+  const T* level_inverse(int level, int64_t i) const {
+    return &inverse[((level - 1) * m + i) * padded];
   }
 };
 
@@ -498,37 +502,48 @@ inline __attribute__((always_inline)) Vec<T, L> knot_chunk(
   const Lanes<T, L, kFull> lanes{count};
   auto get = [&](const T* src) __attribute__((always_inline)) { return lanes.get(src); };
   auto put = [&](T* dst, V v) __attribute__((always_inline)) { lanes.put(dst, v); };
-  auto knot = [&](int64_t i) __attribute__((always_inline)) {
-    return load<T, L>(&g.knots[i * stride + p]);
+  auto inverse = [&](int level, int64_t i) __attribute__((always_inline)) {
+    return load<T, L>(g.level_inverse(level, i) + p);
   };
   const V xv = get(x + p), lo = load<T, L>(&g.lo[p]), hi = load<T, L>(&g.hi[p]);
   const V xc = clamp ? vmin<T, L>(vmax<T, L>(xv, lo), hi) : xv;
-  V b[kMaxVectorKnots], lower[kMaxVectorKnots];
-  // Order 0: the indicator of each interval (NaN fails every comparison: all zero).
-  // (Selecting with the comparison masks, `mask ? one : zero`, made GCC's AVX-512 code
-  // five times slower than its AVX2 code; the masks are -1/0 integers, converted here.)
-  V left = knot(0);
-  for (int64_t i = 0; i + 2 < m; ++i) {
-    const V right = knot(i + 1);
-    b[i] = -__builtin_convertvector((xc >= left) & (xc < right), V);
-    left = right;
+  V b[kMaxVectorKnots], lower[kMaxVectorKnots], to_knot[kMaxVectorKnots];
+  // x - t_i, exactly zero only where x == t_i, so its sign places x against every knot.
+  for (int64_t i = 0; i < m; ++i) to_knot[i] = xc - load<T, L>(&g.knots[i * stride + p]);
+  if (kGrad && k == 1) {  // order 1's derivative reads order 0: the interval indicators
+    // (NaN fails every comparison: all zero. Selecting with the comparison masks, `mask ?
+    // one : zero`, made GCC's AVX-512 code five times slower than its AVX2 code; the masks
+    // are -1/0 integers, converted here.)
+    for (int64_t i = 0; i + 2 < m; ++i)
+      lower[i] = -__builtin_convertvector((to_knot[i] >= T(0)) & (to_knot[i + 1] < T(0)), V);
+    lower[m - 2] =
+        -__builtin_convertvector((to_knot[m - 2] >= T(0)) & (to_knot[m - 1] <= T(0)), V);
   }
-  b[m - 2] = -__builtin_convertvector((xc >= left) & (xc <= knot(m - 1)), V);  // closed
-  for (int level = 1; level <= k; ++level) {
+  // Order 1 directly: the hat B_{i,1} = max(0, min(w_{1,i}, 1 - w_{1,i+1})) (the rising
+  // side is the smaller on [t_i, t_{i+1}), the falling one on [t_{i+1}, t_{i+2}), one is
+  // negative elsewhere), which spares the indicators and a level of the recursion.
+  const V zero = {};
+  V w = to_knot[0] * inverse(1, 0);
+  for (int64_t i = 0; i + 2 < m; ++i) {
+    const V w_next = to_knot[i + 1] * inverse(1, i + 1);
+    b[i] = vmax<T, L>(vmin<T, L>(w, T(1) - w_next), zero);
+    w = w_next;
+  }
+  for (int level = 2; level <= k; ++level) {
     if (kGrad && level == k)
       for (int64_t i = 0; i + level < m; ++i) lower[i] = b[i];
+    w = to_knot[0] * inverse(level, 0);
     for (int64_t i = 0; i + level + 1 < m; ++i) {
-      const V to_left = (xc - knot(i)) * load<T, L>(g.level_left(level, i) + p);
-      const V to_right = (knot(i + level + 1) - xc) * load<T, L>(g.level_right(level, i) + p);
-      b[i] = to_left * b[i] + to_right * b[i + 1];
+      const V w_next = to_knot[i + 1] * inverse(level, i + 1);
+      b[i] = w * b[i] + (b[i + 1] - w_next * b[i + 1]);
+      w = w_next;
     }
   }
   const int64_t offset = silu ? 1 : 0;
   V acc = {};
   for (int64_t i = 0; i < n; ++i) {
     if (kGrad) {  // B'_{i,k} = k (B_{i,k-1} / (t_{i+k} - t_i) - B_{i+1,k-1} / (t_{i+k+1} - t_{i+1}))
-      const V slope = T(k) * (lower[i] * load<T, L>(g.level_left(k, i) + p) -
-                              lower[i + 1] * load<T, L>(g.level_right(k, i) + p));
+      const V slope = T(k) * (lower[i] * inverse(k, i) - lower[i + 1] * inverse(k, i + 1));
       acc += get(grad + (offset + i) * in + p) * slope;
     }
     if (write_block) put(block + (offset + i) * in + p, b[i]);
@@ -746,6 +761,7 @@ template <typename T, int L, int K>
 struct UniformChunk {
   typedef UniformGrid<T> Grid;
   static constexpr bool kUse512 = true;
+  static constexpr int64_t kRowGroup = 1;  // four constants per input: L1 holds them
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
       const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
@@ -761,6 +777,7 @@ struct KnotChunk {
   // GCC's 512-bit code of this recursion ran 5x slower than its 256-bit code on a Xeon
   // (AVX-512); the 256-bit variant serves both.
   static constexpr bool kUse512 = false;
+  static constexpr int64_t kRowGroup = 8;  // the knot and reciprocal tables, once per group
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
       const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
@@ -777,6 +794,7 @@ struct BasisChunk {
   // and measured on has AVX2 only. Until it is tested and timed on an AVX-512 CPU, those
   // CPUs run the tested 256-bit variant (set kUse512 to true to try it).
   static constexpr bool kUse512 = false;
+  static constexpr int64_t kRowGroup = 1;
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
       const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
@@ -791,31 +809,41 @@ inline __attribute__((always_inline)) void chunk_rows(
     const typename Chunk::Grid& g, const T* x, bool silu, T* block, const T* grad,
     T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
   const int64_t in = g.in, offset = silu ? 1 : 0, width = n + offset;
-  for (int64_t r = begin; r < end; ++r) {
-    const T* xr = x + r * in;
-    T* br = block + r * width * in;
-    const T* dr = kGrad ? grad + r * width * in : nullptr;
-    T* out = kGrad ? grad_x + r * in : nullptr;
+  // Rows go in groups of Chunk::kRowGroup, each chunk of inputs through every row of the
+  // group before the next chunk: a policy whose per-input constants outgrow L1 (the knot
+  // path's tables, (k + 1) m values per input) then reads them once per group, not per row.
+  constexpr int64_t group = Chunk::kRowGroup;
+  for (int64_t first = begin; first < end; first += group) {
+    const int64_t rows = std::min(group, end - first);
+    Vec<T, L> special[group] = {};
+    auto chunk = [&](auto full, int64_t p, int count) __attribute__((always_inline)) {
+      for (int64_t q = 0; q < rows; ++q) {
+        const int64_t r = first + q;
+        special[q] += Chunk::template run<kGrad, decltype(full)::value>(
+            g, x + r * in, silu, block + r * width * in, kGrad ? grad + r * width * in : nullptr,
+            kGrad ? grad_x + r * in : nullptr, p, count, n, clamp, write_block);
+      }
+    };
     int64_t p = 0;
-    Vec<T, L> special = {};
-    for (; p + L <= in; p += L)
-      special += Chunk::template run<kGrad, true>(g, xr, silu, br, dr, out, p, L, n, clamp,
-                                                  write_block);
-    if (p < in)
-      special += Chunk::template run<kGrad, false>(g, xr, silu, br, dr, out, p,
-                                                   static_cast<int>(in - p), n, clamp, write_block);
+    for (; p + L <= in; p += L) chunk(std::true_type(), p, L);
+    if (p < in) chunk(std::false_type(), p, static_cast<int>(in - p));
     // NaN inputs: their spline features (and input gradients) are NaN, not zero. The sum
     // of x - x over the row is NaN only if some x is NaN or infinite, which keeps the
     // check off the fast path.
-    T any = T(0);
-    for (int l = 0; l < L; ++l) any += special[l];
-    if (any == T(0)) continue;
-    for (int64_t q = 0; q < in; ++q) {
-      if (!std::isnan(xr[q])) continue;
-      if (write_block)
-        for (int64_t i = 0; i < n; ++i)
-          br[(offset + i) * in + q] = std::numeric_limits<T>::quiet_NaN();
-      if (kGrad) out[q] = std::numeric_limits<T>::quiet_NaN();
+    for (int64_t q = 0; q < rows; ++q) {
+      T any = T(0);
+      for (int l = 0; l < L; ++l) any += special[q][l];
+      if (any == T(0)) continue;
+      const int64_t r = first + q;
+      const T* xr = x + r * in;
+      T* br = block + r * width * in;
+      for (int64_t c = 0; c < in; ++c) {
+        if (!std::isnan(xr[c])) continue;
+        if (write_block)
+          for (int64_t i = 0; i < n; ++i)
+            br[(offset + i) * in + c] = std::numeric_limits<T>::quiet_NaN();
+        if (kGrad) grad_x[r * in + c] = std::numeric_limits<T>::quiet_NaN();
+      }
     }
   }
 }
@@ -1087,10 +1115,17 @@ void pack_impl(const T* base, const T* spline, const T* scaler, T* out, int64_t 
       T* w = out + o * width * in;
       if (base != nullptr)
         for (int64_t p = 0; p < in; ++p) w[p] = base[o * in + p];
-      for (int64_t p = 0; p < in; ++p) {
-        const T c = scaler != nullptr ? scaler[o * in + p] : T(1);
-        const T* s = spline + (o * in + p) * n;
-        for (int64_t i = 0; i < n; ++i) w[(offset + i) * in + p] = s[i] * c;
+      // Plane by plane: contiguous stores, strided loads from the (in, n) splines of row o
+      // (a few kB, in L1). Input by input, the stores went `in` elements apart, which ran
+      // at about 4 cycles per value and made the packing 4 % of a 240 x 240 layer's step.
+      const T* s = spline + o * in * n;
+      const T* c = scaler != nullptr ? scaler + o * in : nullptr;
+      for (int64_t i = 0; i < n; ++i) {
+        T* plane = w + (offset + i) * in;
+        if (c != nullptr)
+          for (int64_t p = 0; p < in; ++p) plane[p] = s[p * n + i] * c[p];
+        else
+          for (int64_t p = 0; p < in; ++p) plane[p] = s[p * n + i];
       }
     }
   });
@@ -1105,17 +1140,24 @@ void unpack_impl(const T* grad, const T* spline, const T* scaler, T* grad_base, 
       const T* g = grad + o * width * in;
       if (grad_base != nullptr)
         for (int64_t p = 0; p < in; ++p) grad_base[o * in + p] = g[p];
-      for (int64_t p = 0; p < in; ++p) {
-        const T c = scaler != nullptr ? scaler[o * in + p] : T(1);
-        const T* s = spline + (o * in + p) * n;
-        T* gs = grad_spline != nullptr ? grad_spline + (o * in + p) * n : nullptr;
-        T acc = T(0);
-        for (int64_t i = 0; i < n; ++i) {
-          const T value = g[(offset + i) * in + p];
-          if (gs != nullptr) gs[i] = value * c;
-          acc += value * s[i];
+      // Plane by plane, as in pack_impl: contiguous loads from the packed gradient, the
+      // strided accesses on the (in, n) splines of row o, which L1 holds. The scaler's
+      // gradient sums over i in the same order as input by input would.
+      const T* s = spline + o * in * n;
+      const T* c = scaler != nullptr ? scaler + o * in : nullptr;
+      T* gs = grad_spline != nullptr ? grad_spline + o * in * n : nullptr;
+      T* gc = grad_scaler != nullptr ? grad_scaler + o * in : nullptr;
+      if (gc != nullptr) std::fill(gc, gc + in, T(0));
+      for (int64_t i = 0; i < n; ++i) {
+        const T* plane = g + (offset + i) * in;
+        if (gs != nullptr) {
+          if (c != nullptr)
+            for (int64_t p = 0; p < in; ++p) gs[p * n + i] = plane[p] * c[p];
+          else
+            for (int64_t p = 0; p < in; ++p) gs[p * n + i] = plane[p];
         }
-        if (grad_scaler != nullptr) grad_scaler[o * in + p] = acc;
+        if (gc != nullptr)
+          for (int64_t p = 0; p < in; ++p) gc[p] += plane[p] * s[p * n + i];
       }
     }
   });
