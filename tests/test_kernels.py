@@ -140,7 +140,7 @@ def test_uniform_fast_path_equals_scipy(rows, in_features, grid_size, seed, orde
 
 @settings(max_examples=40, deadline=None)
 @given(
-    rows=st.integers(1, 21),  # the knot path takes rows in groups of eight: several groups
+    rows=st.integers(1, 21),
     in_features=st.integers(1, 33),
     grid_size=st.integers(1, 12),
     order=st.integers(1, 4),
@@ -166,8 +166,8 @@ def test_knot_vector_path_equals_scipy(rows, in_features, grid_size, order, seed
 @pytest.mark.parametrize("order", [1, 3])
 @pytest.mark.parametrize("uniform", [True, False])
 def test_non_finite_inputs_in_full_and_partial_groups(uniform, order):
-    # Rows 0-2 and 9-11: the knot path (uniform=False, and order 1) takes rows in groups of
-    # eight, so rows 9-11 are in the second group, at other positions than in the first.
+    # The same inputs in rows 0-2 and 9-11 (rows between them clean), on the uniform path
+    # (uniform, order 3) and on the knot path (the others), each row's NaN handled apart.
     grid = make_grid(19, 5, order, (-1.0, 1.0))
     if not uniform:
         grid = (grid + 0.1 * torch.rand(grid.shape, generator=torch.Generator().manual_seed(1)))

@@ -18,7 +18,6 @@
 #include <optional>
 #include <string>
 #include <tuple>
-#include <type_traits>
 #include <vector>
 
 namespace {
@@ -454,9 +453,10 @@ inline __attribute__((always_inline)) Vec<T, L> uniform_chunk(
 // so each update is B_i <- w_i B_i + (1 - w_{i+1}) B_{i+1}: one table load, one product
 // and two fused multiply-adds, with the differences x - t_i computed once for all levels;
 // order 1 is the hat max(0, min(w_{1,i}, 1 - w_{1,i+1})) without the indicators of order 0.
-// Rows go in groups (KnotChunk::kRowGroup) so that the tables, (k + 1) m values per input,
-// are read from L1. Together these made the backward pass 0.83-0.95x the time of the
-// two-table recursion row by row (128 x 240 inputs, G = 5, orders 1-4, AMD EPYC, AVX2).
+// Together these made the backward pass 0.87-0.97x the time of the two-table recursion
+// (128 to 1024 rows x 240 inputs, G = 5, orders 1-4, AMD EPYC, AVX2). (Taking rows in
+// groups, each chunk of inputs through eight rows so that the tables are read from L1,
+// gained nothing more: the block's stores, not the table loads, bound the loop.)
 // The intervals are half-open [t_i, t_{i+1}) except the last, which is closed, as in the
 // local scheme (graphkan/functional/bspline.py).
 constexpr int64_t kMaxVectorKnots = 40;  // grids with more knots take the scalar scheme
@@ -761,7 +761,6 @@ template <typename T, int L, int K>
 struct UniformChunk {
   typedef UniformGrid<T> Grid;
   static constexpr bool kUse512 = true;
-  static constexpr int64_t kRowGroup = 1;  // four constants per input: L1 holds them
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
       const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
@@ -777,7 +776,6 @@ struct KnotChunk {
   // GCC's 512-bit code of this recursion ran 5x slower than its 256-bit code on a Xeon
   // (AVX-512); the 256-bit variant serves both.
   static constexpr bool kUse512 = false;
-  static constexpr int64_t kRowGroup = 8;  // the knot and reciprocal tables, once per group
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
       const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
@@ -794,7 +792,6 @@ struct BasisChunk {
   // and measured on has AVX2 only. Until it is tested and timed on an AVX-512 CPU, those
   // CPUs run the tested 256-bit variant (set kUse512 to true to try it).
   static constexpr bool kUse512 = false;
-  static constexpr int64_t kRowGroup = 1;
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
       const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
@@ -809,41 +806,31 @@ inline __attribute__((always_inline)) void chunk_rows(
     const typename Chunk::Grid& g, const T* x, bool silu, T* block, const T* grad,
     T* grad_x, int64_t begin, int64_t end, int64_t n, bool clamp, bool write_block) {
   const int64_t in = g.in, offset = silu ? 1 : 0, width = n + offset;
-  // Rows go in groups of Chunk::kRowGroup, each chunk of inputs through every row of the
-  // group before the next chunk: a policy whose per-input constants outgrow L1 (the knot
-  // path's tables, (k + 1) m values per input) then reads them once per group, not per row.
-  constexpr int64_t group = Chunk::kRowGroup;
-  for (int64_t first = begin; first < end; first += group) {
-    const int64_t rows = std::min(group, end - first);
-    Vec<T, L> special[group] = {};
-    auto chunk = [&](auto full, int64_t p, int count) __attribute__((always_inline)) {
-      for (int64_t q = 0; q < rows; ++q) {
-        const int64_t r = first + q;
-        special[q] += Chunk::template run<kGrad, decltype(full)::value>(
-            g, x + r * in, silu, block + r * width * in, kGrad ? grad + r * width * in : nullptr,
-            kGrad ? grad_x + r * in : nullptr, p, count, n, clamp, write_block);
-      }
-    };
+  for (int64_t r = begin; r < end; ++r) {
+    const T* xr = x + r * in;
+    T* br = block + r * width * in;
+    const T* dr = kGrad ? grad + r * width * in : nullptr;
+    T* out = kGrad ? grad_x + r * in : nullptr;
     int64_t p = 0;
-    for (; p + L <= in; p += L) chunk(std::true_type(), p, L);
-    if (p < in) chunk(std::false_type(), p, static_cast<int>(in - p));
+    Vec<T, L> special = {};
+    for (; p + L <= in; p += L)
+      special += Chunk::template run<kGrad, true>(g, xr, silu, br, dr, out, p, L, n, clamp,
+                                                  write_block);
+    if (p < in)
+      special += Chunk::template run<kGrad, false>(g, xr, silu, br, dr, out, p,
+                                                   static_cast<int>(in - p), n, clamp, write_block);
     // NaN inputs: their spline features (and input gradients) are NaN, not zero. The sum
     // of x - x over the row is NaN only if some x is NaN or infinite, which keeps the
     // check off the fast path.
-    for (int64_t q = 0; q < rows; ++q) {
-      T any = T(0);
-      for (int l = 0; l < L; ++l) any += special[q][l];
-      if (any == T(0)) continue;
-      const int64_t r = first + q;
-      const T* xr = x + r * in;
-      T* br = block + r * width * in;
-      for (int64_t c = 0; c < in; ++c) {
-        if (!std::isnan(xr[c])) continue;
-        if (write_block)
-          for (int64_t i = 0; i < n; ++i)
-            br[(offset + i) * in + c] = std::numeric_limits<T>::quiet_NaN();
-        if (kGrad) grad_x[r * in + c] = std::numeric_limits<T>::quiet_NaN();
-      }
+    T any = T(0);
+    for (int l = 0; l < L; ++l) any += special[l];
+    if (any == T(0)) continue;
+    for (int64_t q = 0; q < in; ++q) {
+      if (!std::isnan(xr[q])) continue;
+      if (write_block)
+        for (int64_t i = 0; i < n; ++i)
+          br[(offset + i) * in + q] = std::numeric_limits<T>::quiet_NaN();
+      if (kGrad) out[q] = std::numeric_limits<T>::quiet_NaN();
     }
   }
 }
