@@ -20,7 +20,6 @@ def fresh_loader(monkeypatch):
     monkeypatch.setattr(_kernels, "_origin", None)
     monkeypatch.setattr(_kernels, "_failed", None)
     monkeypatch.setattr(_kernels, "_prebuilt_library", lambda: None)
-    monkeypatch.setattr(_kernels, "_register_fakes", lambda: None)
     monkeypatch.delenv("GRAPHKAN_DISABLE_KERNELS", raising=False)
     calls = []
 

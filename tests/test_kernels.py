@@ -7,6 +7,7 @@ give the torch implementation's block and input gradient for any row width, any 
 with and without the SiLU plane, clamped or not, at knots, outside the grid and for NaN/inf.
 """
 
+import os
 import subprocess
 import sys
 
@@ -364,9 +365,9 @@ def test_flop_counter_counts_the_fused_layer_as_its_floor(basis, base_activation
 
 
 def test_a_flop_counter_entered_before_the_kernels_load_counts_them():
-    # The kernels load on the first forward, inside the counter, which has copied the
-    # formulas it knows when it was created: a fresh process, as a user counting the FLOPs
-    # of a freshly built model has.
+    # The kernels load on the first forward, inside the counter, which copied the formulas
+    # it knows when it was created: a fresh process, as a user counting the FLOPs of a
+    # freshly built model has. (The operators and their formulas are defined at import.)
     code = (
         "import torch\n"
         "from torch.utils.flop_counter import FlopCounterMode\n"
@@ -385,3 +386,27 @@ def test_a_flop_counter_entered_before_the_kernels_load_counts_them():
     assert result.returncode == 0, result.stderr
     width = 5 + 3 + 1  # G + k B-splines and the SiLU plane
     assert int(result.stdout.split()[-1]) == 2 * 37 * 5 * width * 6
+
+
+def test_the_operators_and_their_fakes_exist_before_the_kernels_load():
+    # What torch.compile traces with (fake tensors) needs no compiled library: a fresh
+    # process with the kernels disabled still has the operators' schemas and fake kernels.
+    code = (
+        "import torch\n"
+        "from torch._subclasses.fake_tensor import FakeTensorMode\n"
+        "from graphkan import _kernels\n"
+        "assert not _kernels.available()\n"
+        "with FakeTensorMode():\n"
+        "    x, grid = torch.empty(7, 3), torch.empty(3, 12)\n"
+        "    spline = torch.empty(4, 3, 8)\n"
+        "    options = _kernels.KernelOptions(3, True, False).packed()\n"
+        "    forward = torch.ops.graphkan.kan_linear_forward\n"
+        "    y = forward(x, grid, None, spline, None, None, options)\n"
+        "print(y.shape[0], y.shape[1])\n"
+    )
+    env = {**os.environ, "GRAPHKAN_DISABLE_KERNELS": "1"}
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split()[-2:] == ["7", "4"]

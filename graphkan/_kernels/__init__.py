@@ -180,7 +180,6 @@ def _load() -> bool:
         if _origin is None:
             _jit_build()
             _origin = "jit"
-        _register_fakes()
     except Exception as error:  # no compiler, no ninja, ...: fall back, say why once
         _origin = None
         _failed = f"{type(error).__name__}: {error}"
@@ -241,9 +240,29 @@ def workspace_bytes() -> int:
     return int(torch.ops.graphkan.workspace_bytes()) if _origin is not None else 0
 
 
-# ----------------------------------------------------------------- fake operators
-# Shapes only, for torch.compile's tracing (FakeTensor): registered once the library has
-# defined the operators.
+# ------------------------------------------------------------------------ operators
+# The layer's operators, defined here at import, before the library that implements them
+# for the CPU is loaded (lazily, on the first forward: the library adds the helpers
+# set_isa, release_workspace, workspace_bytes, option_names and parallel_threads). Their
+# fake kernels (shapes only, for torch.compile's tracing) and FLOP formulas are registered
+# with them, so a FlopCounterMode or a compilation that starts before the first forward
+# knows them too.
+
+_SCHEMAS = {
+    "kan_linear_forward": "(Tensor x, Tensor grid, Tensor? base_weight, Tensor spline_weight, "
+    "Tensor? spline_scaler, Tensor? bias, int[] options) -> Tensor",
+    "kan_linear_backward": "(Tensor grad_out, Tensor x, Tensor grid, Tensor? base_weight, "
+    "Tensor spline_weight, Tensor? spline_scaler, int[] options) "
+    "-> (Tensor, Tensor, Tensor, Tensor, Tensor)",
+    # The two passes alone, for the tests: the block, and the input gradient from the
+    # block's gradient (with write_block, `grad` is overwritten by the block).
+    "kan_features": "(Tensor x, Tensor grid, bool silu, int[] options) -> Tensor",
+    "kan_features_grad_x": "(Tensor x, Tensor grid, Tensor(a!) grad, bool silu, "
+    "int[] options) -> Tensor",
+}
+_LIBRARY = torch.library.Library("graphkan", "FRAGMENT")  # kept: dropping it undefines them
+for _name, _schema in _SCHEMAS.items():
+    _LIBRARY.define(_name + _schema)
 
 
 def _fake_forward(
@@ -283,10 +302,8 @@ def _fake_backward(
     )
 
 
-def _register_fakes() -> None:
-    torch.library.register_fake("graphkan::kan_linear_forward", _fake_forward)
-    torch.library.register_fake("graphkan::kan_linear_backward", _fake_backward)
-    _register_flop_formulas()
+torch.library.register_fake("graphkan::kan_linear_forward", _fake_forward, lib=_LIBRARY)
+torch.library.register_fake("graphkan::kan_linear_backward", _fake_backward, lib=_LIBRARY)
 
 
 # --------------------------------------------------------------------- flop formulas
@@ -318,30 +335,10 @@ def _backward_flops(
 
 
 def _register_flop_formulas() -> None:
-    from torch.utils.flop_counter import flop_registry, register_flop_formula
+    from torch.utils.flop_counter import register_flop_formula
 
-    forward, backward = (
-        torch.ops.graphkan.kan_linear_forward,
-        torch.ops.graphkan.kan_linear_backward,
-    )
-    if forward not in flop_registry:
-        register_flop_formula(forward)(_forward_flops)
-    if backward not in flop_registry:
-        register_flop_formula(backward)(_backward_flops)
-    _teach_active_flop_counters((forward, backward))
+    register_flop_formula(torch.ops.graphkan.kan_linear_forward)(_forward_flops)
+    register_flop_formula(torch.ops.graphkan.kan_linear_backward)(_backward_flops)
 
 
-def _teach_active_flop_counters(operators) -> None:
-    """Give the formulas to every FlopCounterMode active now. A counter copies the global
-    registry when it is created, and the kernels load lazily, on the first forward: a
-    model's first forward inside a counter would otherwise count its KAN layers as 0 FLOPs
-    in that counter (a FLOP count of a freshly built model, the usual case)."""
-    from torch.utils._python_dispatch import _get_current_dispatch_mode_stack
-    from torch.utils.flop_counter import flop_registry
-
-    for mode in _get_current_dispatch_mode_stack():
-        counter = getattr(mode, "counter", mode)  # FlopCounterMode's dispatch mode
-        registry = getattr(counter, "flop_registry", None)
-        if isinstance(registry, dict):
-            for operator in operators:
-                registry.setdefault(operator, flop_registry[operator])
+_register_flop_formulas()

@@ -1460,15 +1460,11 @@ int64_t parallel_threads(int64_t rows, int64_t grain) {
 // One route in: torch.library operators, called the same way in eager code and under
 // torch.compile. Optional tensors are `Tensor?` (None in Python); `options` is the
 // Options list above. The operators that take tensors run on CPU tensors only.
-TORCH_LIBRARY(graphkan, m) {
-  m.def("kan_linear_forward(Tensor x, Tensor grid, Tensor? base_weight, Tensor spline_weight, "
-        "Tensor? spline_scaler, Tensor? bias, int[] options) -> Tensor");
-  m.def("kan_linear_backward(Tensor grad_out, Tensor x, Tensor grid, Tensor? base_weight, "
-        "Tensor spline_weight, Tensor? spline_scaler, int[] options) "
-        "-> (Tensor, Tensor, Tensor, Tensor, Tensor)");
-  m.def("kan_features(Tensor x, Tensor grid, bool silu, int[] options) -> Tensor");
-  m.def("kan_features_grad_x(Tensor x, Tensor grid, Tensor(a!) grad, bool silu, "
-        "int[] options) -> Tensor");
+// The layer's operators are defined in Python (_SCHEMAS in graphkan/_kernels/__init__.py,
+// at `import graphkan`), so that their fake kernels and FLOP formulas exist before this
+// library is loaded, lazily, on the first forward; it implements them for the CPU below
+// and adds the helpers here.
+TORCH_LIBRARY_FRAGMENT(graphkan, m) {
   m.def("release_workspace() -> ()", &release_workspace);
   m.def("workspace_bytes() -> int", &workspace_bytes);
   m.def("set_isa(int level) -> int", &set_isa);
