@@ -1103,8 +1103,10 @@ void pack_impl(const T* base, const T* spline, const T* scaler, T* out, int64_t 
       if (base != nullptr)
         for (int64_t p = 0; p < in; ++p) w[p] = base[o * in + p];
       // Plane by plane: contiguous stores, strided loads from the (in, n) splines of row o
-      // (a few kB, in L1). Input by input, the stores went `in` elements apart, which ran
-      // at about 4 cycles per value and made the packing 4 % of a 240 x 240 layer's step.
+      // (a few kB, in L1). Input by input, the stores went `in` elements apart and ran at
+      // about 1.4 ns per value on an AMD EPYC: the two packs of a 1024 x 240 -> 240 step
+      // took about 4 % of its products' time (a one-row forward of that layer, mostly this
+      // packing, took 0.76 ms; plane by plane 0.42 ms).
       const T* s = spline + o * in * n;
       const T* c = scaler != nullptr ? scaler + o * in : nullptr;
       for (int64_t i = 0; i < n; ++i) {
