@@ -396,6 +396,12 @@ inline T sigmoid(T v) {
   return T(1) / (std::exp(-v) + T(1));
 }
 
+// silu'(x) = s (1 + x (1 - s)) with s = sigmoid(x), for a scalar or a vector V of T.
+template <typename T, typename V>
+inline __attribute__((always_inline)) V silu_slope(V x, V s) {
+  return s * (T(1) + x * (T(1) - s));
+}
+
 // The end of every chunk: the clamp's zero derivative outside the grid range, the SiLU
 // plane and its derivative, the input gradient. Returns x - x: zero, or NaN where x is
 // NaN or infinite (the row loop handles those inputs afterwards).
@@ -406,8 +412,7 @@ inline __attribute__((always_inline)) Vec<T, L> finish_chunk(
   if (kGrad && clamp) acc = (xv < lo) | (xv > hi) ? Vec<T, L>{} : acc;  // d clamp / dx = 0
   if (silu) {
     const Vec<T, L> s = vsigmoid<T, L>(xv);
-    if (kGrad)  // silu'(x) = s (1 + x (1 - s)) with s = sigmoid(x)
-      acc += lanes.get(grad + p) * (s * (T(1) + xv * (T(1) - s)));
+    if (kGrad) acc += lanes.get(grad + p) * silu_slope<T>(xv, s);
     if (write_block) lanes.put(block + p, xv * s);
   }
   if (kGrad) lanes.put(grad_x + p, acc);
@@ -737,7 +742,7 @@ void cubic_rows_narrow(const UniformGrid<T>& g, const T* x, bool silu, T* block,
           if (first + q >= 0 && first + q < n) acc += dr[(offset + first + q) * in + p] * slopes[q];
         acc *= g.inv_h[p];
         if (clamp && (xv < g.lo[p] || xv > g.hi[p])) acc = T(0);
-        if (silu) acc += dr[p] * (s * (T(1) + xv * (T(1) - s)));
+        if (silu) acc += dr[p] * silu_slope<T>(xv, s);
         grad_x[r * in + p] = std::isnan(xv) ? nan : acc;
       }
       if (write_block) {
@@ -991,7 +996,7 @@ void generic_grad_x(const T* x, const T* grid, const T* grad, bool silu, T* out,
       T acc = T(0);
       if (silu) {
         const T s = sigmoid(xv);
-        acc = row[p] * (s * (T(1) + xv * (T(1) - s)));
+        acc = row[p] * silu_slope<T>(xv, s);
       }
       if (std::isnan(xv)) {
         out[r * in + p] = std::numeric_limits<T>::quiet_NaN();
