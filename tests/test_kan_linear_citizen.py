@@ -94,6 +94,29 @@ def test_inference_mode_then_training_on_another_thread(backend):
     assert not errors, errors
 
 
+@pytest.mark.skipif(not _kernels.available(), reason="the fused kernels are not built")
+def test_calls_without_autograd_skip_the_autograd_function(monkeypatch):
+    # No graph to record (no_grad, inference_mode): the operator is called directly, which
+    # halves a small layer's call. Same values as the recorded call, bit for bit, on every
+    # input shape; with grad enabled the Function still runs (training needs it).
+    layer = _layer(6, 4, dtype=torch.float64)
+    inputs = [torch.rand(shape, dtype=torch.float64) * 2 - 1 for shape in [(9, 6), (6,), (2, 3, 6)]]
+    expected = [layer(x).detach() for x in inputs]
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("KANFunction.apply called without autograd")
+
+    monkeypatch.setattr(_kan_function.KANFunction, "apply", refuse)
+    for x, want in zip(inputs, expected, strict=True):
+        with torch.no_grad():
+            assert torch.equal(layer(x), want)
+        with torch.inference_mode():
+            got = layer(x)
+        assert got.shape == want.shape and torch.equal(got, want)
+    with pytest.raises(AssertionError, match="without autograd"):
+        layer(inputs[0])
+
+
 def test_update_grid_and_lazy_init_under_inference_mode_leave_a_trainable_layer(backend):
     layer, lazy = KANLinear(4, 3), KANLinear(-1, 3)
     with torch.inference_mode():

@@ -20,6 +20,7 @@ for the torch fallback, and the reference the tests compare the kernels with.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import torch
@@ -51,19 +52,55 @@ def _use_kernels(x: Tensor, order: int) -> bool:
 
 
 def _kernel_options(
-    order: int, uniform: bool, clamp: bool, basis: int = 0, num_bases: int = 0, **needs: bool
-) -> _kernels.KernelOptions:
-    # The tile sizes are read here, at each call, so that tests can change them.
-    return _kernels.KernelOptions(
+    order: int,
+    uniform: bool,
+    clamp: bool,
+    basis: int = 0,
+    num_bases: int = 0,
+    needs: tuple[bool, bool, bool, bool, bool] = (False,) * 5,
+) -> tuple[int, ...]:
+    """The operators' ``int[]`` of options; ``needs`` are the gradients asked of
+    ``kan_linear_backward``: (x, base weight, spline weight, scaler, bias)."""
+    # The tile sizes are read here, at each call, so that tests can change them; the list
+    # itself is built once per combination in eager code (a layer asks for the same one at
+    # every call, and building the NamedTuple took a few microseconds of a small layer's
+    # call). Traced code builds it directly: dynamo warns about lru_cache wrappers, and a
+    # compiled graph holds the list as a constant anyway.
+    key = (order, uniform, clamp, basis, num_bases, needs, TILE_ELEMENTS, MIN_TILE_ROWS)
+    if torch.compiler.is_compiling():
+        return _packed_options(*key)
+    return _cached_packed_options(*key)
+
+
+def _packed_options(
+    order: int,
+    uniform: bool,
+    clamp: bool,
+    basis: int,
+    num_bases: int,
+    needs: tuple[bool, bool, bool, bool, bool],
+    tile_elements: int,
+    min_tile_rows: int,
+) -> tuple[int, ...]:
+    need_x, need_base, need_spline, need_scaler, need_bias = needs
+    options = _kernels.KernelOptions(
         order,
         uniform,
         clamp,
-        tile_elements=TILE_ELEMENTS,
-        min_tile_rows=MIN_TILE_ROWS,
+        tile_elements=tile_elements,
+        min_tile_rows=min_tile_rows,
+        need_x=need_x,
+        need_base=need_base,
+        need_spline=need_spline,
+        need_scaler=need_scaler,
+        need_bias=need_bias,
         basis=basis,
         num_bases=num_bases,
-        **needs,
     )
+    return tuple(options.packed())
+
+
+_cached_packed_options = functools.lru_cache(maxsize=256)(_packed_options)
 
 
 def _tile_rows(rows: int, block_width: int, device: torch.device) -> int:
@@ -251,7 +288,7 @@ class KANFunction(torch.autograd.Function):
         if ctx.use_kernels:  # the whole layer in C++ (see kan_features.cpp)
             options = _kernel_options(order, uniform, clamp, basis, num_bases)
             return torch.ops.graphkan.kan_linear_forward(
-                x, grid, base_weight, spline_weight, spline_scaler, bias, options.packed()
+                x, grid, base_weight, spline_weight, spline_scaler, bias, options
             )
         weight = _packed_weight(base_weight, spline_weight, spline_scaler)
         rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1), x.device)
@@ -284,22 +321,11 @@ class KANFunction(torch.autograd.Function):
             return (grad_x, None, grad_base, grad_spline, grad_scaler, grad_bias, *_NONES)
         if ctx.use_kernels:
             order, uniform, _, clamp, basis, num_bases = ctx.options
-            options = _kernel_options(
-                order,
-                uniform,
-                clamp,
-                basis,
-                num_bases,
-                need_x=need_x,
-                need_base=need_base,
-                need_spline=need_spline,
-                need_scaler=need_scaler,
-                need_bias=need_bias,
-            )
-            grads = torch.ops.graphkan.kan_linear_backward(
-                grad_out, x, grid, base_weight, spline_weight, spline_scaler, options.packed()
-            )
             wanted = (need_x, need_base, need_spline, need_scaler, need_bias)
+            options = _kernel_options(order, uniform, clamp, basis, num_bases, wanted)
+            grads = torch.ops.graphkan.kan_linear_backward(
+                grad_out, x, grid, base_weight, spline_weight, spline_scaler, options
+            )
             grad_x, grad_base, grad_spline, grad_scaler, grad_bias = (
                 grad if need else None for grad, need in zip(grads, wanted, strict=True)
             )
@@ -385,7 +411,12 @@ def kan_linear(
     Under a torch.func transform the plain-torch forward runs instead, which every
     transform can trace; everything else goes through :class:`KANFunction`."""
     args = (x, grid, base_weight, spline_weight, spline_scaler, bias)
-    options = (order, uniform, clamp, basis, num_bases)
     if torch._C._are_functorch_transforms_active():
-        return reference_kan_linear(*args, *options)
-    return KANFunction.apply(*args, *options)
+        return reference_kan_linear(*args, order, uniform, clamp, basis, num_bases)
+    if not torch.is_grad_enabled() and _use_kernels(x, order):
+        # Nothing to record (no_grad, inference_mode): the operator itself, without the
+        # autograd Function around it, which cost a small layer about as much as its maths
+        # (a 16 x 32 -> 32 call: 65 us in the operator, 70 us more through apply).
+        options = _kernel_options(order, uniform, clamp, basis, num_bases)
+        return torch.ops.graphkan.kan_linear_forward(*args, options)
+    return KANFunction.apply(*args, order, uniform, clamp, basis, num_bases)

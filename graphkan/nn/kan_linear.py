@@ -321,12 +321,15 @@ class KANLinear(torch.nn.Module):
     def _check_input(self, x: Tensor, autocast: bool = False) -> None:
         if not isinstance(x, Tensor):
             raise TypeError(f"KANLinear expects a torch.Tensor, got {type(x).__name__}")
-        if self.is_lazy and x.dim() >= 1 and x.size(-1) >= 1:
-            self._materialize(x.size(-1))
         if x.dim() < 1 or x.size(-1) != self.in_features:
-            raise ValueError(
-                f"KANLinear expects inputs of shape (..., {self.in_features}), got {tuple(x.shape)}"
-            )
+            # A lazy layer (in_features == -1 until now) takes its size from this input.
+            if self.is_lazy and x.dim() >= 1 and x.size(-1) >= 1:
+                self._materialize(x.size(-1))
+            else:
+                raise ValueError(
+                    f"KANLinear expects inputs of shape (..., {self.in_features}), "
+                    f"got {tuple(x.shape)}"
+                )
         if not x.is_floating_point():
             raise TypeError(f"KANLinear expects a floating-point input, got {x.dtype}")
         if x.device != self.spline_weight.device:
@@ -349,7 +352,8 @@ class KANLinear(torch.nn.Module):
         autocast = _autocast_dtype(x) is not None
         self._check_input(x, autocast=autocast)
         shape = x.shape
-        x = x.reshape(-1, self.in_features)
+        if x.dim() != 2:
+            x = x.reshape(-1, self.in_features)
         grid, function = self.grid, kan_linear
         if autocast:
             # The basis in float32 (at least), through the plain-torch route: its products
@@ -377,7 +381,7 @@ class KANLinear(torch.nn.Module):
         )
         if not fused:
             out = F.linear(self.base_activation(x), self.base_weight, self.bias) + out
-        return out.reshape(*shape[:-1], self.out_features)
+        return out if len(shape) == 2 else out.reshape(*shape[:-1], self.out_features)
 
     def _warn_out_of_grid(self, x: Tensor) -> None:
         low, high = self.grid_bounds()
