@@ -164,43 +164,58 @@ def test_knot_vector_path_equals_scipy(rows, in_features, grid_size, order, seed
             np.testing.assert_allclose(planes[:, i, p], np.nan_to_num(spline), atol=1e-12)
 
 
-@pytest.mark.parametrize("order", [1, 3])
-@pytest.mark.parametrize("uniform", [True, False])
-def test_non_finite_inputs_in_full_and_partial_groups(uniform, order):
-    # The same inputs in rows 0-2 and 9-11 (rows between them clean), on the uniform path
-    # (uniform, order 3) and on the knot path (the others), each row's NaN handled apart.
-    grid = make_grid(19, 5, order, (-1.0, 1.0))
+# (uniform, order, grid size): the uniform closed form, the knot-vector path (non-uniform
+# grids, and order 1 on any grid) and the scalar scheme (more than 40 knots).
+NON_FINITE_PATHS = [(True, 3, 5), (False, 3, 5), (True, 1, 5), (False, 1, 5), (False, 3, 40)]
+
+
+@pytest.mark.parametrize("base", [True, False])
+@pytest.mark.parametrize(("uniform", "order", "grid_size"), NON_FINITE_PATHS)
+def test_non_finite_inputs_in_full_and_partial_groups(uniform, order, grid_size, base):
+    # The same inputs in rows 0-2 and 9-11 (rows between them clean), each row's NaN and
+    # infinities handled apart. Beyond the grid every B-spline is 0, at +-inf too, on
+    # every path (the Cox-de Boor recursion used to meet inf * 0 there and give NaN).
+    grid = make_grid(19, grid_size, order, (-1.0, 1.0))
     if not uniform:
-        grid = (grid + 0.1 * torch.rand(grid.shape, generator=torch.Generator().manual_seed(1)))
+        grid = grid + 0.1 * torch.rand(grid.shape, generator=torch.Generator().manual_seed(1))
         grid = grid.sort(dim=1).values
-    # Infinite inputs only on the uniform path: there every B-spline is exactly 0 at +-inf,
-    # while the Cox-de Boor recursion (the knot path and the torch scheme alike) meets
-    # inf * 0 and gives NaN features, which the layer's output row shows either way.
-    closed_form = uniform and order == 3
     x = torch.rand(12, 19) * 2 - 1
     for row in (0, 9):
         x[row, 2] = float("nan")  # in a full chunk of eight inputs
         x[row + 1, 17] = float("nan")  # in the partial chunk at the end of the row
-        if closed_form:
-            x[row + 2, 5] = float("inf")
-            x[row + 2, 6] = -float("inf")
-    block = kernel_features(x, grid, order, uniform, True, False).view(12, -1, 19)
-    expected = _kan_function.features(x, grid, order, uniform, True, False).view(12, -1, 19)
+        x[row + 2, 5] = float("inf")
+        x[row + 2, 6] = -float("inf")
+        x[row + 2, 18] = float("inf")  # partial chunk
+    block = kernel_features(x, grid, order, uniform, base, False).view(12, -1, 19)
+    expected = _kan_function.features(x, grid, order, uniform, base, False).view(12, -1, 19)
+    splines = block[:, 1:] if base else block
     nan = torch.isnan(x).unsqueeze(1).expand_as(block)
     torch.testing.assert_close(block[~nan], expected[~nan], equal_nan=True)  # silu(-inf) = nan
     for row in (0, 9):
         # A NaN input poisons its features on both paths (the kernels: every spline plane).
-        assert torch.isnan(block[row, 1:, 2]).all() and torch.isnan(block[row + 1, 1:, 17]).all()
-        assert torch.isnan(expected[row, 1:, 2]).any()
-        assert torch.isnan(expected[row + 1, 1:, 17]).any()
-        if closed_form:
-            assert (block[row + 2, 1:, 5:7] == 0).all()  # beyond the grid, splines vanish
-    assert not torch.isnan(block[3:9, 1:]).any()  # the rows between are untouched
-    finite = torch.isfinite(x)
+        assert torch.isnan(splines[row, :, 2]).all() and torch.isnan(splines[row + 1, :, 17]).all()
+        assert torch.isnan(expected[row, :, 2]).any()
+        assert torch.isnan(expected[row + 1, :, 17]).any()
+        for column in (5, 6, 18):
+            assert (splines[row + 2, :, column] == 0).all()  # beyond the grid, splines vanish
+            assert (expected[row + 2, int(base) :, column] == 0).all()
+    assert not torch.isnan(block[3:9]).any()  # the rows between are untouched
     grad = torch.randn(block.shape)
-    grad_x, _ = kernel_grad_x(x, grid, grad.view(12, -1), order, uniform, True, False)
-    assert torch.isnan(grad_x[~torch.isfinite(x) & torch.isnan(x)]).all()
+    grad_x, _ = kernel_grad_x(x, grid, grad.view(12, -1), order, uniform, base, False)
+    reference = _kan_function.features_grad_x(
+        x, grid, grad.view(12, -1), order, uniform, base, False
+    )
+    finite = torch.isfinite(x)
+    assert torch.isnan(grad_x[torch.isnan(x)]).all()
     assert torch.isfinite(grad_x[finite]).all()
+    torch.testing.assert_close(grad_x[finite], reference[finite])
+    infinite = torch.isinf(x)
+    # At +-inf only the SiLU plane's term is left, NaN as torch's own silu backward gives
+    # (s (1 + x (1 - s)) meets inf * 0); spline-only layers get 0.
+    if base:
+        assert torch.isnan(grad_x[infinite]).all() and torch.isnan(reference[infinite]).all()
+    else:
+        assert (grad_x[infinite] == 0).all() and (reference[infinite] == 0).all()
 
 
 @pytest.mark.parametrize("order", [2, 3, 4])

@@ -766,6 +766,7 @@ template <typename T, int L, int K>
 struct UniformChunk {
   typedef UniformGrid<T> Grid;
   static constexpr bool kUse512 = true;
+  static constexpr bool kVanishAtInfinity = true;  // B-splines: 0 beyond the grid
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
       const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
@@ -781,6 +782,7 @@ struct KnotChunk {
   // GCC's 512-bit code of this recursion ran 5x slower than its 256-bit code on a Xeon
   // (AVX-512); the 256-bit variant serves both.
   static constexpr bool kUse512 = false;
+  static constexpr bool kVanishAtInfinity = true;
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
       const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
@@ -797,6 +799,8 @@ struct BasisChunk {
   // and measured on has AVX2 only. Until it is tested and timed on an AVX-512 CPU, those
   // CPUs run the tested 256-bit variant (set kUse512 to true to try it).
   static constexpr bool kUse512 = false;
+  // Chebyshev polynomials of tanh(+-inf) = +-1 are +-1, not 0: no fix-up at infinity.
+  static constexpr bool kVanishAtInfinity = false;
   template <bool kGrad, bool kFull>
   static inline __attribute__((always_inline)) Vec<T, L> run(
       const Grid& g, const T* x, bool silu, T* block, const T* grad, T* grad_x, int64_t p,
@@ -824,18 +828,23 @@ inline __attribute__((always_inline)) void chunk_rows(
     if (p < in)
       special += Chunk::template run<kGrad, false>(g, xr, silu, br, dr, out, p,
                                                    static_cast<int>(in - p), n, clamp, write_block);
-    // NaN inputs: their spline features (and input gradients) are NaN, not zero. The sum
-    // of x - x over the row is NaN only if some x is NaN or infinite, which keeps the
-    // check off the fast path.
+    // NaN inputs: their spline features (and input gradients) are NaN, not zero. Infinite
+    // ones, unclamped: every B-spline and its derivative is 0 there (beyond the grid),
+    // which the closed form gives but the Cox-de Boor recursion, meeting inf * 0, does
+    // not; the input gradient is then the SiLU plane's term alone, which is NaN at +-inf
+    // (s (1 + x (1 - s)) meets inf * 0, as torch's silu backward does). The sum of x - x
+    // over the row is NaN only if some x is NaN or infinite, which keeps the check off
+    // the fast path.
     T any = T(0);
     for (int l = 0; l < L; ++l) any += special[l];
     if (any == T(0)) continue;
     for (int64_t q = 0; q < in; ++q) {
-      if (!std::isnan(xr[q])) continue;
+      const bool nan = std::isnan(xr[q]);
+      if (!nan && !(Chunk::kVanishAtInfinity && !clamp && std::isinf(xr[q]))) continue;
+      const T value = nan ? std::numeric_limits<T>::quiet_NaN() : T(0);
       if (write_block)
-        for (int64_t i = 0; i < n; ++i)
-          br[(offset + i) * in + q] = std::numeric_limits<T>::quiet_NaN();
-      if (kGrad) out[q] = std::numeric_limits<T>::quiet_NaN();
+        for (int64_t i = 0; i < n; ++i) br[(offset + i) * in + q] = value;
+      if (kGrad) out[q] = silu ? std::numeric_limits<T>::quiet_NaN() : value;
     }
   }
 }

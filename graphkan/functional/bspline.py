@@ -331,9 +331,11 @@ def basis_and_derivative(
         first, local, deriv = uniform_local_basis(x, grid, order, derivative=derivative)
     else:
         first, local, deriv, inside = local_basis(x, grid, order, derivative=derivative)
-        mask = inside.unsqueeze(-1).to(local.dtype)
-        local = local * mask
-        deriv = deriv * mask if deriv is not None else None
+        # Zero outside [t_0, t_{m-1}], +-inf included (where the recursion met inf * 0),
+        # but NaN stays NaN: a NaN input poisons its features.
+        keep = (inside | x.isnan()).unsqueeze(-1)
+        local = torch.where(keep, local, 0.0)
+        deriv = torch.where(keep, deriv, 0.0) if deriv is not None else None
     dense = dense_from_local(first, local, num_bases) if values else None
     dense_deriv = dense_from_local(first, deriv, num_bases) if deriv is not None else None
     return dense, dense_deriv

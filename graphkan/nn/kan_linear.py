@@ -76,7 +76,9 @@ class KANLinear(torch.nn.Module):
     values fell outside; costs a host sync) or ``"clamp"`` (the spline sees its input
     clamped to ``grid_range``, so each spline is continued as a constant). Use
     :meth:`update_grid` to move the grid to the data instead. Non-finite inputs are
-    never hidden: a NaN or infinite input makes its output row NaN/inf.
+    never hidden: a NaN or infinite input makes its output row NaN/inf (through the base
+    branch; the B-splines themselves are 0 at :math:`\pm\infty` and NaN at NaN, on every
+    grid and code path).
 
     Mixed precision: under :func:`torch.autocast` (CPU or CUDA) the layer behaves like
     ``nn.Linear``: its matrix product runs in the autocast dtype (float16 or bfloat16) and
