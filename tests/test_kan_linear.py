@@ -11,6 +11,7 @@ import torch.nn.functional as F
 from conftest import KAN_BACKENDS, use_kan_backend
 from scipy.interpolate import BSpline
 
+from graphkan import _kernels
 from graphkan.functional import bspline_basis
 from graphkan.nn import KANLinear, _kan_function
 
@@ -373,6 +374,25 @@ def test_row_tiles_give_the_untiled_result(monkeypatch, need_input_grad):
     if need_input_grad:
         torch.testing.assert_close(dx_tiled, dx_whole, rtol=1e-13, atol=1e-13)
     assert torch.autograd.gradcheck(lambda x: layer(x), (x.detach().requires_grad_(),))
+
+
+def test_kernel_options_follow_the_tile_settings_and_gradients_asked(monkeypatch):
+    # The operators' option list is built once per combination: the tile settings (which
+    # tests and users may change at run time) and the gradients asked are part of the key.
+    names = _kernels.KernelOptions._fields
+    default = (_kan_function.TILE_ELEMENTS, _kan_function.MIN_TILE_ROWS)
+    before = dict(zip(names, _kan_function._kernel_options(3, True, False), strict=True))
+    assert (before["tile_elements"], before["min_tile_rows"]) == default
+    monkeypatch.setattr(_kan_function, "TILE_ELEMENTS", 1)
+    monkeypatch.setattr(_kan_function, "MIN_TILE_ROWS", 7)
+    after = dict(zip(names, _kan_function._kernel_options(3, True, False), strict=True))
+    assert (after["tile_elements"], after["min_tile_rows"]) == (1, 7)
+    needs = (True, False, True, False, True)
+    asked = dict(
+        zip(names, _kan_function._kernel_options(2, False, True, 0, 0, needs), strict=True)
+    )
+    assert [asked[f"need_{n}"] for n in ("x", "base", "spline", "scaler", "bias")] == list(needs)
+    assert (asked["order"], asked["uniform"], asked["clamp"]) == (2, 0, 1)
 
 
 def test_non_finite_inputs_poison_only_their_row():
