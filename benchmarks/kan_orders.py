@@ -275,12 +275,16 @@ def speedups(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
         two = _find(results, threads=2, **key)
         if two is None:
             continue
+        warm = r.get("ratio_warm"), two.get("ratio_warm")
         out.append(
             {
                 **key,
                 "layer": r["layer_ms"] / two["layer_ms"],
                 "floor": r["floor_ms"] / two["floor_ms"],
                 "ratio_change": two["ratio"] - r["ratio"],
+                # Over the warm-buffer floor (--warm-floor): the same comparison without
+                # the floor's page faults on its fresh buffers, which two threads share.
+                "ratio_change_warm": None if None in warm else warm[1] - warm[0],
             }
         )
     return out
@@ -315,11 +319,15 @@ def evaluate_goals(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
         [(cell(r), r["ratio"]) for r in results if r["ratio"] is not None],
         LIMIT_RATIO,
     )
+    ups = speedups(results)
     add(
         "ratio on 2 threads - ratio on 1 thread <= 0.1",
-        [(cell(s), s["ratio_change"]) for s in speedups(results)],
+        [(cell(s), s["ratio_change"]) for s in ups],
         LIMIT_THREADS,
     )
+    warm = [(cell(s), s["ratio_change_warm"]) for s in ups if s["ratio_change_warm"] is not None]
+    if warm:
+        add("over the warm floor: ratio on 2 threads - on 1 thread <= 0.1", warm, LIMIT_THREADS)
     for key, limit in (
         ("y_fp64", 1e-12),
         ("grad_x_fp64", 1e-12),

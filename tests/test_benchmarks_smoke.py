@@ -313,6 +313,9 @@ def test_reported_ratios_are_paired_ratios_to_the_reference(tmp_path, monkeypatc
     assert len(fake.factor) == 3
 
 
+CELL_KEYS = ("rows", "grid_size", "order", "grid", "mode")
+
+
 def test_kan_orders_benchmark_smoke(tmp_path):
     from benchmarks import kan_orders
 
@@ -377,7 +380,16 @@ def test_kan_orders_benchmark_smoke(tmp_path):
     # One speed-up per cell measured on both thread counts, the floor's beside the layer's.
     assert len(payload["speedups"]) == len(payload["results"]) // 2
     assert all(s["layer"] > 0 and s["floor"] > 0 for s in payload["speedups"])
-    assert {g["goal"] for g in payload["goals"]} >= {"fwd+bwd <= 1.3x its floor"}
+    for s in payload["speedups"]:  # the thread comparison over the warm floor too
+        one, two = (
+            kan_orders._find(payload["results"], threads=t, **{k: s[k] for k in CELL_KEYS})
+            for t in (1, 2)
+        )
+        assert s["ratio_change_warm"] == pytest.approx(two["ratio_warm"] - one["ratio_warm"])
+    goals = {g["goal"]: g for g in payload["goals"]}
+    assert "fwd+bwd <= 1.3x its floor" in goals
+    warm_goal = goals["over the warm floor: ratio on 2 threads - on 1 thread <= 0.1"]
+    assert warm_goal["cells"] == len(payload["speedups"])
     text = (tmp_path / "kan_orders.md").read_text()
     assert "## 64 rows, 1 thread, compiled" in text and "| G=10, update_grid |" in text
     assert "Speed-up from 1 to 2 threads" in text and "load average" in text
