@@ -82,22 +82,21 @@ def _packed_options(
     tile_elements: int,
     min_tile_rows: int,
 ) -> tuple[int, ...]:
-    need_x, need_base, need_spline, need_scaler, need_bias = needs
     options = _kernels.KernelOptions(
         order,
         uniform,
         clamp,
         tile_elements=tile_elements,
         min_tile_rows=min_tile_rows,
-        need_x=need_x,
-        need_base=need_base,
-        need_spline=need_spline,
-        need_scaler=need_scaler,
-        need_bias=need_bias,
         basis=basis,
         num_bases=num_bases,
+        **dict(zip(_NEED_FIELDS, needs, strict=True)),
     )
     return tuple(options.packed())
+
+
+# KernelOptions' fields for the gradients asked of kan_linear_backward, in `needs` order.
+_NEED_FIELDS = ("need_x", "need_base", "need_spline", "need_scaler", "need_bias")
 
 
 _cached_packed_options = functools.lru_cache(maxsize=256)(_packed_options)
