@@ -284,11 +284,11 @@ class KANFunction(torch.autograd.Function):
         ctx.save_for_backward(x, grid, base_weight, spline_weight, spline_scaler)
         ctx.options = (order, uniform, base, clamp, basis, num_bases)
         ctx.use_kernels = _use_kernels(x, order)
-        if ctx.use_kernels:  # the whole layer in C++ (see kan_features.cpp)
-            options = _kernel_options(order, uniform, clamp, basis, num_bases)
-            return torch.ops.graphkan.kan_linear_forward(
-                x, grid, base_weight, spline_weight, spline_scaler, bias, options
-            )
+        if ctx.use_kernels:
+            return _fused_forward(
+                x, grid, base_weight, spline_weight, spline_scaler, bias,
+                order, uniform, clamp, basis, num_bases,
+            )  # fmt: skip
         weight = _packed_weight(base_weight, spline_weight, spline_scaler)
         rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1), x.device)
         if rows <= tile:
@@ -408,14 +408,36 @@ def kan_linear(
     given only when the base activation (SiLU) is fused into the feature block.
 
     Under a torch.func transform the plain-torch forward runs instead, which every
-    transform can trace; everything else goes through :class:`KANFunction`."""
+    transform can trace; with nothing to record (no_grad, inference_mode) and the kernels
+    built, their forward operator alone; everything else goes through
+    :class:`KANFunction`."""
     args = (x, grid, base_weight, spline_weight, spline_scaler, bias)
+    options = (order, uniform, clamp, basis, num_bases)
     if torch._C._are_functorch_transforms_active():
-        return reference_kan_linear(*args, order, uniform, clamp, basis, num_bases)
+        return reference_kan_linear(*args, *options)
     if not torch.is_grad_enabled() and _use_kernels(x, order):
-        # Nothing to record (no_grad, inference_mode): the operator itself, without the
-        # autograd Function around it, which cost a small layer about as much as its maths
-        # (a 16 x 32 -> 32 call: 65 us in the operator, 70 us more through apply).
-        options = _kernel_options(order, uniform, clamp, basis, num_bases)
-        return torch.ops.graphkan.kan_linear_forward(*args, options)
-    return KANFunction.apply(*args, order, uniform, clamp, basis, num_bases)
+        # Without the autograd Function around the operator, which cost a small layer
+        # about as much as its maths (a 16 x 32 -> 32 call: 65 us in the operator, 70 us
+        # more through apply).
+        return _fused_forward(*args, *options)
+    return KANFunction.apply(*args, *options)
+
+
+def _fused_forward(
+    x: Tensor,
+    grid: Tensor,
+    base_weight: Tensor | None,
+    spline_weight: Tensor,
+    spline_scaler: Tensor | None,
+    bias: Tensor | None,
+    order: int,
+    uniform: bool,
+    clamp: bool,
+    basis: int,
+    num_bases: int,
+) -> Tensor:
+    """The whole forward in C++ (kan_features.cpp): block, products and bias."""
+    options = _kernel_options(order, uniform, clamp, basis, num_bases)
+    return torch.ops.graphkan.kan_linear_forward(
+        x, grid, base_weight, spline_weight, spline_scaler, bias, options
+    )
