@@ -285,10 +285,8 @@ class KANFunction(torch.autograd.Function):
         ctx.options = (order, uniform, base, clamp, basis, num_bases)
         ctx.use_kernels = _use_kernels(x, order)
         if ctx.use_kernels:
-            return _fused_forward(
-                x, grid, base_weight, spline_weight, spline_scaler, bias,
-                order, uniform, clamp, basis, num_bases,
-            )  # fmt: skip
+            tensors = (x, grid, base_weight, spline_weight, spline_scaler, bias)
+            return _fused_forward(tensors, order, uniform, clamp, basis, num_bases)
         weight = _packed_weight(base_weight, spline_weight, spline_scaler)
         rows, tile = x.size(0), _tile_rows(x.size(0), weight.size(1), x.device)
         if rows <= tile:
@@ -419,25 +417,19 @@ def kan_linear(
         # Without the autograd Function around the operator, which cost a small layer
         # about as much as its maths (a 16 x 32 -> 32 call: 65 us in the operator, 70 us
         # more through apply).
-        return _fused_forward(*args, *options)
+        return _fused_forward(args, *options)
     return KANFunction.apply(*args, *options)
 
 
 def _fused_forward(
-    x: Tensor,
-    grid: Tensor,
-    base_weight: Tensor | None,
-    spline_weight: Tensor,
-    spline_scaler: Tensor | None,
-    bias: Tensor | None,
+    tensors: tuple[Tensor | None, ...],
     order: int,
     uniform: bool,
     clamp: bool,
     basis: int,
     num_bases: int,
 ) -> Tensor:
-    """The whole forward in C++ (kan_features.cpp): block, products and bias."""
+    """The whole forward in C++ (kan_features.cpp): block, products and bias, for the
+    tensors ``(x, grid, base_weight, spline_weight, spline_scaler, bias)``."""
     options = _kernel_options(order, uniform, clamp, basis, num_bases)
-    return torch.ops.graphkan.kan_linear_forward(
-        x, grid, base_weight, spline_weight, spline_scaler, bias, options
-    )
+    return torch.ops.graphkan.kan_linear_forward(*tensors, options)
