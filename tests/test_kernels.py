@@ -260,6 +260,31 @@ def test_workspace_is_kept_bounded_and_released():
     torch.testing.assert_close(layer(x), first, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_tiles_hold_the_element_budget_per_thread(monkeypatch, threads):
+    """The kernels' tile (seen as the kept block buffer) and the torch path's tile follow one
+    rule: about TILE_ELEMENTS block values per thread, so two threads get tiles twice as
+    tall (each thread's share of a tile stays the size that one thread's tile has)."""
+    from graphkan.nn import release_workspace
+
+    monkeypatch.setattr(_kan_function, "TILE_ELEMENTS", 9 * 24 * 50)  # 50 rows per thread
+    monkeypatch.setattr(_kan_function, "MIN_TILE_ROWS", 1)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        layer, x = KANLinear(24, 5), torch.randn(1000, 24)
+        release_workspace()
+        with torch.no_grad():
+            layer(x)
+        tile = _kan_function._tile_rows(1000, 9 * 24, torch.device("cpu"))
+        kept_block = _kernels.workspace_bytes() - 5 * 9 * 24 * 4  # less the packed weight
+    finally:
+        torch.set_num_threads(before)
+        release_workspace()
+    assert tile == 50 * threads
+    assert kept_block == tile * 9 * 24 * 4
+
+
 def test_threads_do_not_share_scratch_buffers():
     """Each thread has its own buffers: concurrent calls give the serial results."""
     import threading

@@ -218,11 +218,12 @@ def release_workspace() -> None:
     """Free the scratch buffers that the kernels keep between calls in the calling thread.
 
     :class:`~graphkan.nn.KANLinear` on the CPU builds its feature block in tiles of rows
-    through one buffer per thread (about 1M values: 4 MiB in float32) and packs its weights
-    into another, both reused by the next call, because torch has no caching allocator on
-    the CPU and fresh memory costs a page fault per 4 KiB on first touch. A buffer never
-    grows beyond 2**24 values (larger requests are allocated per call), and it is
-    allocated again when needed after this call.
+    through one buffer per calling thread (about 1M values, 4 MiB in float32, for each of
+    the ``torch.get_num_threads()`` threads that share a tile, counted up to 16) and packs
+    its weights into another, both reused by the next call, because torch has no caching
+    allocator on the CPU and fresh memory costs a page fault per 4 KiB on first touch. A
+    buffer never grows beyond 2**24 values (larger requests are allocated per call), and it
+    is allocated again when needed after this call.
     """
     if _origin is not None:
         torch.ops.graphkan.release_workspace()

@@ -31,12 +31,18 @@ from graphkan import _kernels
 from graphkan.functional.bases import BSPLINE, basis_range, other_basis_and_derivative
 from graphkan.functional.bspline import basis_and_derivative
 
-# Rows per tile: tiles of about this many block elements (4 MiB of float32) stay in the
-# cache between the kernel that writes them and the product that reads them, while the
-# products keep their full speed down to about a hundred rows. Measured on a 2-core Xeon
-# (AVX-512) at 1024 and 16384 rows x 240 inputs: 1M elements beat 8M, on par with 0.5M.
+# Rows per tile: tiles of about this many block elements per thread (4 MiB of float32)
+# stay in the cache between the kernel that writes them and the product that reads them,
+# while the products keep their full speed down to about a hundred rows. Measured on a
+# 2-core Xeon (AVX-512) at 1024 and 16384 rows x 240 inputs: 1M elements beat 8M, on par
+# with 0.5M. Per thread, because the products and the row loops split each tile between
+# the threads: on two threads of a 2-core EPYC at 1024 rows x 240 inputs, tiles of 1M
+# elements instead of 2M made eight grids and orders 1-6 % slower (median new/old time
+# 0.94-0.99 over 9 interleaved rounds; no difference measurable at 16384 rows). Threads
+# count up to MAX_TILE_THREADS, as in tile_rows in graphkan/_kernels/kan_features.cpp.
 TILE_ELEMENTS = 1 << 20
 MIN_TILE_ROWS = 64
+MAX_TILE_THREADS = 16
 # KANFunction.backward: no gradients for (order, uniform, clamp, basis, num_bases).
 _NONES = (None,) * 5
 
@@ -102,13 +108,21 @@ _NEED_FIELDS = ("need_x", "need_base", "need_spline", "need_scaler", "need_bias"
 _cached_packed_options = functools.lru_cache(maxsize=256)(_packed_options)
 
 
+# A constant for dynamo (which cannot trace torch.get_num_threads and would break the graph
+# there): a compiled graph keeps the tiles of the thread count it was compiled at. Tiles
+# change the speed, not the values beyond rounding.
+@torch.compiler.assume_constant_result
+def _tile_threads() -> int:
+    return min(max(torch.get_num_threads(), 1), MAX_TILE_THREADS)
+
+
 def _tile_rows(rows: int, block_width: int, device: torch.device) -> int:
     """Rows per tile: at most the budget, split evenly (no small leftover tile). Tiles are
     for a CPU cache: on other devices (CUDA) the block is one tensor, so each call is one
     graph of a few large operations instead of thousands of small launches."""
     if device.type != "cpu":
         return max(rows, 1)
-    budget = max(MIN_TILE_ROWS, TILE_ELEMENTS // max(block_width, 1))
+    budget = max(MIN_TILE_ROWS, TILE_ELEMENTS * _tile_threads() // max(block_width, 1))
     tiles = max(1, -(-rows // budget))
     return max(1, -(-rows // tiles))
 
