@@ -260,11 +260,13 @@ def test_workspace_is_kept_bounded_and_released():
     torch.testing.assert_close(layer(x), first, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("threads", [1, 2])
-def test_tiles_hold_the_element_budget_per_thread(monkeypatch, threads):
+@pytest.mark.parametrize(("rows", "threads", "tile"), [(1000, 1, 50), (1000, 2, 100), (150, 2, 75)])
+def test_tiles_hold_the_element_budget_per_thread(monkeypatch, rows, threads, tile):
     """The kernels' tile (seen as the kept block buffer) and the torch path's tile follow one
     rule: about TILE_ELEMENTS block values per thread, so two threads get tiles twice as
-    tall (each thread's share of a tile stays the size that one thread's tile has)."""
+    tall (each thread's share of a tile stays the size that one thread's tile has), but
+    beyond one thread's budget never more than half the block (150 rows: two tiles of 75,
+    not one of 150), which keeps the peak memory below the floor's."""
     from graphkan.nn import release_workspace
 
     monkeypatch.setattr(_kan_function, "TILE_ELEMENTS", 9 * 24 * 50)  # 50 rows per thread
@@ -272,16 +274,16 @@ def test_tiles_hold_the_element_budget_per_thread(monkeypatch, threads):
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        layer, x = KANLinear(24, 5), torch.randn(1000, 24)
+        layer, x = KANLinear(24, 5), torch.randn(rows, 24)
         release_workspace()
         with torch.no_grad():
             layer(x)
-        tile = _kan_function._tile_rows(1000, 9 * 24, torch.device("cpu"))
+        torch_tile = _kan_function._tile_rows(rows, 9 * 24, torch.device("cpu"))
         kept_block = _kernels.workspace_bytes() - 5 * 9 * 24 * 4  # less the packed weight
     finally:
         torch.set_num_threads(before)
         release_workspace()
-    assert tile == 50 * threads
+    assert torch_tile == tile
     assert kept_block == tile * 9 * 24 * 4
 
 

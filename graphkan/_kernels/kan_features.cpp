@@ -1324,17 +1324,22 @@ torch::Tensor scratch(torch::Tensor* slots, int64_t rows, int64_t cols,
   return slot.narrow(0, 0, numel).view({rows, cols});
 }
 
-// tile_elements is a budget per thread (threads counted up to kMaxTileThreads, the same
-// rule as _tile_rows in graphkan/nn/_kan_function.py): the products and the row loops
+// tile_elements is a budget per thread (threads counted up to kMaxTileThreads), the same
+// rule as _tile_rows in graphkan/nn/_kan_function.py: the products and the row loops
 // split each tile between the threads, and thinner tiles cost two threads 2-6 % of a
-// 1024-row call (240 inputs, eight grids and orders). Capped so that on many cores a
-// default tile still fits the kept buffer (16 x 1M = kMaxKeptElements).
+// 1024-row call (240 inputs, eight grids and orders). Beyond one thread's budget a tile
+// takes at most half the block, so the kept buffer stays half of what the floor's own
+// block gradient holds (one whole-block tile on two threads made the peak 1.48x the
+// floor's at 1024 rows, grid 3). Capped so that on many cores a default tile still fits
+// the kept buffer (16 x 1M = kMaxKeptElements).
 constexpr int64_t kMaxTileThreads = 16;
 
 int64_t tile_rows(int64_t rows, int64_t block_width, const Options& o) {
+  const int64_t width = std::max<int64_t>(block_width, 1);
   const int64_t threads = std::clamp<int64_t>(at::get_num_threads(), 1, kMaxTileThreads);
-  const int64_t budget = std::max(
-      o.min_tile_rows, o.tile_elements * threads / std::max<int64_t>(block_width, 1));
+  const int64_t elements =
+      std::min(o.tile_elements * threads, std::max(o.tile_elements, rows * width / 2));
+  const int64_t budget = std::max(o.min_tile_rows, elements / width);
   const int64_t tiles = std::max<int64_t>(1, (rows + budget - 1) / budget);
   return std::max<int64_t>(1, (rows + tiles - 1) / tiles);
 }

@@ -38,8 +38,10 @@ from graphkan.functional.bspline import basis_and_derivative
 # with 0.5M. Per thread, because the products and the row loops split each tile between
 # the threads: on two threads of a 2-core EPYC at 1024 rows x 240 inputs, tiles of 1M
 # elements instead of 2M made eight grids and orders 1-6 % slower (median new/old time
-# 0.94-0.99 over 9 interleaved rounds; no difference measurable at 16384 rows). Threads
-# count up to MAX_TILE_THREADS, as in tile_rows in graphkan/_kernels/kan_features.cpp.
+# 0.94-0.99 over 9 interleaved rounds; no difference measurable at 16384 rows). Beyond
+# one thread's budget a tile takes at most half the block, which keeps the peak memory
+# under the floor's (whose block gradient is the whole block). Threads count up to
+# MAX_TILE_THREADS; the rule is tile_rows's in graphkan/_kernels/kan_features.cpp.
 TILE_ELEMENTS = 1 << 20
 MIN_TILE_ROWS = 64
 MAX_TILE_THREADS = 16
@@ -122,7 +124,9 @@ def _tile_rows(rows: int, block_width: int, device: torch.device) -> int:
     graph of a few large operations instead of thousands of small launches."""
     if device.type != "cpu":
         return max(rows, 1)
-    budget = max(MIN_TILE_ROWS, TILE_ELEMENTS * _tile_threads() // max(block_width, 1))
+    width = max(block_width, 1)
+    elements = min(TILE_ELEMENTS * _tile_threads(), max(TILE_ELEMENTS, rows * width // 2))
+    budget = max(MIN_TILE_ROWS, elements // width)
     tiles = max(1, -(-rows // budget))
     return max(1, -(-rows // tiles))
 
