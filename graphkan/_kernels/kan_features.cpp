@@ -1326,8 +1326,9 @@ torch::Tensor scratch(torch::Tensor* slots, int64_t rows, int64_t cols,
 
 // tile_elements is a budget per thread (threads counted up to kMaxTileThreads), the same
 // rule as _tile_rows in graphkan/nn/_kan_function.py: the products and the row loops
-// split each tile between the threads, and thinner tiles cost two threads 2-6 % of a
-// 1024-row call (240 inputs, eight grids and orders). Beyond one thread's budget a tile
+// split each tile between the threads, and thinner tiles cost two threads a few % at
+// 1024 rows (kan_orders, 240 inputs: the median of the 64 two-thread cells went from 1.21x
+// to 1.15x the floor, the one-thread cells stayed at 1.15x). Beyond one thread's budget a tile
 // takes at most half the block, so the kept buffer stays half of what the floor's own
 // block gradient holds (one whole-block tile on two threads made the peak 1.48x the
 // floor's at 1024 rows, grid 3). Capped so that on many cores a default tile still fits

@@ -36,9 +36,9 @@ from graphkan.functional.bspline import basis_and_derivative
 # while the products keep their full speed down to about a hundred rows. Measured on a
 # 2-core Xeon (AVX-512) at 1024 and 16384 rows x 240 inputs: 1M elements beat 8M, on par
 # with 0.5M. Per thread, because the products and the row loops split each tile between
-# the threads: on two threads of a 2-core EPYC at 1024 rows x 240 inputs, tiles of 1M
-# elements instead of 2M made eight grids and orders 1-6 % slower (median new/old time
-# 0.94-0.99 over 9 interleaved rounds; no difference measurable at 16384 rows). Beyond
+# the threads: on two threads of a 2-core EPYC at 1024 rows x 240 inputs, the median of
+# kan_orders' 64 cells went from 1.21x to 1.15x the floor with per-thread tiles (the
+# one-thread cells stayed at 1.15x; no difference measurable at 16384 rows). Beyond
 # one thread's budget a tile takes at most half the block, which keeps the peak memory
 # under the floor's (whose block gradient is the whole block). Threads count up to
 # MAX_TILE_THREADS; the rule is tile_rows's in graphkan/_kernels/kan_features.cpp.
