@@ -62,6 +62,8 @@ WARM_FLOOR = "floor, warm buffers"
 LIMIT_RATIO = 1.3
 LIMIT_THREADS = 0.1
 LIMIT_MEMORY = 1.3
+# What names a cell apart from its thread count (the speed-ups pair cells on these).
+CELL_KEYS = ("rows", "grid_size", "order", "grid", "mode")
 
 
 def variants(grids: list[str], compiled: bool) -> list[str]:
@@ -271,7 +273,7 @@ def speedups(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for r in results:
         if r["threads"] != 1:
             continue
-        key = {k: r[k] for k in ("rows", "grid_size", "order", "grid", "mode")}
+        key = {k: r[k] for k in CELL_KEYS}
         two = _find(results, threads=2, **key)
         if two is None:
             continue

@@ -313,9 +313,6 @@ def test_reported_ratios_are_paired_ratios_to_the_reference(tmp_path, monkeypatc
     assert len(fake.factor) == 3
 
 
-CELL_KEYS = ("rows", "grid_size", "order", "grid", "mode")
-
-
 def test_kan_orders_benchmark_smoke(tmp_path):
     from benchmarks import kan_orders
 
@@ -381,10 +378,8 @@ def test_kan_orders_benchmark_smoke(tmp_path):
     assert len(payload["speedups"]) == len(payload["results"]) // 2
     assert all(s["layer"] > 0 and s["floor"] > 0 for s in payload["speedups"])
     for s in payload["speedups"]:  # the thread comparison over the warm floor too
-        one, two = (
-            kan_orders._find(payload["results"], threads=t, **{k: s[k] for k in CELL_KEYS})
-            for t in (1, 2)
-        )
+        cell = {k: s[k] for k in kan_orders.CELL_KEYS}
+        one, two = (kan_orders._find(payload["results"], threads=t, **cell) for t in (1, 2))
         assert s["ratio_change_warm"] == pytest.approx(two["ratio_warm"] - one["ratio_warm"])
     goals = {g["goal"]: g for g in payload["goals"]}
     assert "fwd+bwd <= 1.3x its floor" in goals
