@@ -292,6 +292,32 @@ def speedups(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def thread_changes(ups: list[dict[str, Any]], key: str = "ratio_change") -> list[dict[str, Any]]:
+    """Per row count, the distribution over the cells of the 2-thread ratio minus the
+    1-thread ratio (``key``: ``ratio_change`` or ``ratio_change_warm``). A thread penalty
+    moves the whole distribution (its median); run-to-run noise spreads the cells around
+    it, so a few cells beyond the limit with a median near 0 read as noise."""
+    out = []
+    for rows in sorted({s["rows"] for s in ups}):
+        values = [s[key] for s in ups if s["rows"] == rows and s[key] is not None]
+        if not values:
+            continue
+        summary = H.summarize(values, number=1)
+        out.append(
+            {
+                "rows": rows,
+                "cells": len(values),
+                "median": summary.median,
+                "q1": summary.q1,
+                "q3": summary.q3,
+                "min": min(values),
+                "max": max(values),
+                "above_limit": sum(v > LIMIT_THREADS for v in values),
+            }
+        )
+    return out
+
+
 def evaluate_goals(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Issue 13's goals, one line per goal with its worst cell and how many cells miss."""
     goals = []
@@ -433,6 +459,31 @@ def render_markdown(payload: dict[str, Any]) -> str:
                             )
                         table.append(cells)
                 lines += [H.markdown_table(["grid", *(f"order {k}" for k in orders)], table), ""]
+        lines += [
+            "### The thread change over all cells",
+            "",
+            "The ratio on 2 threads minus the ratio on 1 thread (the goal: <= "
+            f"{LIMIT_THREADS}), its distribution over the cells of each row count: a "
+            "penalty of two threads would move the median; noise spreads the cells around "
+            "it.",
+            "",
+        ]
+        table = []
+        for floor, key in (("floor", "ratio_change"), ("warm floor", "ratio_change_warm")):
+            for t in thread_changes(ups, key):
+                table.append(
+                    [
+                        str(t["rows"]),
+                        floor,
+                        str(t["cells"]),
+                        f"{t['median']:+.3f}",
+                        f"{t['q1']:+.3f} to {t['q3']:+.3f}",
+                        f"{t['min']:+.3f} to {t['max']:+.3f}",
+                        f"{t['above_limit']}",
+                    ]
+                )
+        headers = ["rows", "over", "cells", "median", "IQR", "range", f"> +{LIMIT_THREADS}"]
+        lines += [H.markdown_table(headers, table), ""]
     if any(r["peak_bytes"] is not None for r in results):
         lines += [
             "## Peak memory of forward+backward",

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -381,13 +382,26 @@ def test_kan_orders_benchmark_smoke(tmp_path):
         cell = {k: s[k] for k in kan_orders.CELL_KEYS}
         one, two = (kan_orders._find(payload["results"], threads=t, **cell) for t in (1, 2))
         assert s["ratio_change_warm"] == pytest.approx(two["ratio_warm"] - one["ratio_warm"])
+    # The distribution of the thread change: its median and count beyond the limit from
+    # the speed-ups' own values, per row count, the same as the goal's count of misses.
+    changes = kan_orders.thread_changes(payload["speedups"])
+    assert [t["rows"] for t in changes] == [64]
+    values = [s["ratio_change"] for s in payload["speedups"]]
+    assert changes[0]["cells"] == len(values)
+    assert changes[0]["median"] == pytest.approx(statistics.median(values))
+    assert changes[0]["min"] == min(values) and changes[0]["max"] == max(values)
     goals = {g["goal"]: g for g in payload["goals"]}
+    assert (
+        changes[0]["above_limit"]
+        == goals["ratio on 2 threads - ratio on 1 thread <= 0.1"]["missed"]
+    )
     assert "fwd+bwd <= 1.3x its floor" in goals
     warm_goal = goals["over the warm floor: ratio on 2 threads - on 1 thread <= 0.1"]
     assert warm_goal["cells"] == len(payload["speedups"])
     text = (tmp_path / "kan_orders.md").read_text()
     assert "## 64 rows, 1 thread, compiled" in text and "| G=10, update_grid |" in text
     assert "Speed-up from 1 to 2 threads" in text and "load average" in text
+    assert "### The thread change over all cells" in text
 
 
 def test_pose3d_training_benchmark_smoke(tmp_path: Path) -> None:
