@@ -37,6 +37,8 @@ from typing import Any
 
 import torch
 
+from graphkan.kernels import cpu_model
+
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
@@ -56,18 +58,6 @@ def set_threads(threads: int) -> int:
     with contextlib.suppress(RuntimeError):
         torch.set_num_interop_threads(threads)
     return torch.get_num_threads()
-
-
-def cpu_model() -> str:
-    """The CPU's model name (from /proc/cpuinfo on Linux, else ``platform``)."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def package_version(name: str) -> str | None:
@@ -734,7 +724,7 @@ def graphkan_kernels() -> str | None:
         return None
     try:
         if _kernels.available():
-            return "fused C++ kernels"
+            return f"fused C++ kernels ({_kernels.instruction_set()} vectors)"
         reason = str(getattr(_kernels, "unavailable_reason", lambda: None)())
         # A failed build's reason is the compiler log: its first line says enough.
         return f"torch fallback ({reason.splitlines()[0][:160] if reason else None})"

@@ -4,7 +4,8 @@
 otherwise compiles on its first CPU call (30-60 s once per machine, cached by torch in
 ``TORCH_EXTENSIONS_DIR``), unless the ones built at install time
 (``pip install --no-build-isolation``) match this torch; ``python -m graphkan.kernels
-status`` says whether they are in use, where they come from and, if not, why.
+status`` says whether they are in use, where they come from, which vector instructions
+they run on which CPU and, if they are not in use, why.
 ``scripts/setup-venv.sh`` builds them at install time (or runs the build), so a set-up
 environment never pauses on first use.
 """
@@ -12,17 +13,32 @@ environment never pauses on first use.
 from __future__ import annotations
 
 import argparse
+import platform
 import sys
 
 import torch
 
 from graphkan import _kernels
 
-__all__ = ["available", "build", "origin", "unavailable_reason"]
+__all__ = ["available", "build", "cpu_model", "instruction_set", "origin", "unavailable_reason"]
 
 available = _kernels.available
 origin = _kernels.origin
 unavailable_reason = _kernels.unavailable_reason
+instruction_set = _kernels.instruction_set
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux, else :mod:`platform`'s word): speed
+    and the last digits of float sums depend on it, so benchmarks and results record it."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
+            for line in cpuinfo:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def build() -> bool:
@@ -49,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         threads = torch.get_num_threads()
         print(
             f"graphkan kernels: available (fused C++ CPU kernels, {where}: {origin()}; "
-            f"row loops on {_kernels.parallel_threads()} of {threads} torch threads)"
+            f"row loops on {_kernels.parallel_threads()} of {threads} torch threads; "
+            f"{instruction_set()} vectors on {cpu_model()})"
         )
         return 0
     print(

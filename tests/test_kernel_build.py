@@ -142,3 +142,31 @@ def test_prebuild_cli_builds():
     result = _cli("build")
     assert result.returncode == 0 and "available" in result.stdout
     assert _kernels.origin() in result.stdout
+    # which vector variant on which CPU (a fresh process runs the best its CPU has)
+    from graphkan import kernels
+
+    assert f"vectors on {kernels.cpu_model()}" in result.stdout
+    assert any(f"{name} vectors" in result.stdout for name in _kernels.ISA_NAMES.values())
+
+
+def test_cpu_model_reads_the_model_name_or_falls_back(monkeypatch):
+    import builtins
+    import platform
+
+    from graphkan import kernels
+
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        names = [
+            line.partition(":")[2].strip()
+            for line in cpuinfo.read_text().splitlines()
+            if line.startswith("model name")
+        ]
+        if names:
+            assert kernels.cpu_model() == names[0]
+
+    def no_cpuinfo(path, *args, **kwargs):
+        raise OSError(f"no {path} here")
+
+    monkeypatch.setattr(builtins, "open", no_cpuinfo)
+    assert kernels.cpu_model() == (platform.processor() or platform.machine())

@@ -452,3 +452,8 @@ def test_the_operators_and_their_fakes_exist_before_the_kernels_load():
     )
     assert result.returncode == 0, result.stderr
     assert result.stdout.split()[-2:] == ["7", "4"]
+
+
+def test_instruction_set_names_the_variant_in_use(isa):
+    # Follows set_isa (the fixture lowers it), not only what the CPU supports.
+    assert _kernels.instruction_set() == _kernels.ISA_NAMES[isa]

@@ -28,6 +28,7 @@ import torch
 from examples.pose3d.config import Config, resolve_config
 from examples.pose3d.errors import InputError
 from examples.pose3d.fileio import atomic_write_json, atomic_write_text, read_json
+from graphkan.kernels import cpu_model
 
 __all__ = [
     "ABLATION_AXES",
@@ -202,20 +203,6 @@ def efficiency(model: torch.nn.Module, num_joints: int) -> dict[str, float]:
         "latency_ms_batch1": 1000.0 * statistics.median(times),
         "throughput_batch1024": 1024 / best,
     }
-
-
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo`` on Linux, else :mod:`platform`'s word):
-    results differ in the last digits between CPUs (their vector units round float sums
-    in other orders), so a run records which CPU made it."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
-            for line in cpuinfo:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def machine() -> dict[str, Any]:

@@ -236,6 +236,18 @@ def parallel_threads(rows: int = 1024, grain: int = 16) -> int:
     return int(torch.ops.graphkan.parallel_threads(rows, grain)) if available() else 0
 
 
+#: The kernels' vector variants by level (``set_isa``): AVX-512 CPUs also run the AVX2
+#: variant where its 512-bit code was slower (see README.md beside this file).
+ISA_NAMES = {0: "baseline", 1: "AVX2 + FMA", 2: "AVX-512"}
+
+
+def instruction_set() -> str | None:
+    """The vector variant the kernels run (``"AVX-512"``, ``"AVX2 + FMA"`` or
+    ``"baseline"``: the compiler's default, e.g. SSE2 or NEON), or ``None`` without
+    kernels. The best the CPU supports unless a test lowered it."""
+    return ISA_NAMES[int(torch.ops.graphkan.isa())] if available() else None
+
+
 def workspace_bytes() -> int:
     """Bytes that the calling thread's scratch buffers hold."""
     return int(torch.ops.graphkan.workspace_bytes()) if _origin is not None else 0
@@ -244,7 +256,7 @@ def workspace_bytes() -> int:
 # ------------------------------------------------------------------------ operators
 # The layer's operators, defined here at import, before the library that implements them
 # for the CPU is loaded (lazily, on the first forward: the library adds the helpers
-# set_isa, release_workspace, workspace_bytes, option_names and parallel_threads). Their
+# set_isa, isa, release_workspace, workspace_bytes, option_names and parallel_threads). Their
 # fake kernels (shapes only, for torch.compile's tracing) and FLOP formulas are registered
 # with them, so a FlopCounterMode or a compilation that starts before the first forward
 # knows them too.

@@ -1472,6 +1472,9 @@ int64_t set_isa(int64_t level) {
   return isa_level();
 }
 
+// The vector variant in use (2 AVX-512, 1 AVX2 + FMA, 0 the compiler's baseline).
+int64_t isa_in_use_level() { return isa_level(); }
+
 std::string option_names() { return Options::names(); }
 
 // How many threads at::parallel_for gives a loop over `rows` rows in chunks of at least
@@ -1498,6 +1501,7 @@ TORCH_LIBRARY_FRAGMENT(graphkan, m) {
   m.def("release_workspace() -> ()", &release_workspace);
   m.def("workspace_bytes() -> int", &workspace_bytes);
   m.def("set_isa(int level) -> int", &set_isa);
+  m.def("isa() -> int", &isa_in_use_level);
   m.def("option_names() -> str", &option_names);
   m.def("parallel_threads(int rows, int grain) -> int", &parallel_threads);
 }
