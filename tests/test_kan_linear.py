@@ -69,6 +69,22 @@ def test_leading_dimensions_and_dtypes():
     assert KANLinear(3, 7)(torch.randn(0, 3)).shape == (0, 7)
 
 
+@pytest.mark.parametrize("basis", ["bspline", "rbf", "chebyshev", "fourier"])
+@pytest.mark.parametrize("create_graph", [False, True])
+def test_an_empty_batch_has_zero_gradients(basis, create_graph):
+    # An empty batch (a PyG mini-batch without nodes, say) backpropagates zeros: the torch
+    # path (other devices, half precision, double backward) once failed to infer the
+    # block's width from zero rows.
+    layer = KANLinear(3, 7, basis=basis).double()
+    x = torch.randn(0, 3, dtype=torch.float64, requires_grad=True)
+    y = layer(x)
+    assert y.shape == (0, 7)
+    grads = torch.autograd.grad(y.sum(), [x, *layer.parameters()], create_graph=create_graph)
+    assert grads[0].shape == (0, 3)
+    for grad, param in zip(grads[1:], layer.parameters(), strict=True):
+        assert grad.shape == param.shape and not grad.any()
+
+
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 def test_half_precision_matches_float32_on_the_same_values(dtype):
     """The kernels are float32/float64 code; half precision takes the torch path. It is

@@ -178,7 +178,8 @@ def features_grad_x(
 ) -> Tensor:
     """``dL/dx`` from ``dL/dblock`` (rows, width * in)."""
     rows, in_features = x.shape
-    planes = grad.view(rows, -1, in_features)
+    # The width spelled out: view(rows, -1, in) cannot infer it for an empty batch.
+    planes = grad.view(rows, grad.size(1) // in_features, in_features)
     spline_in = _clamped(x, grid, order, basis_id) if clamp else x
     if basis_id == BSPLINE:
         _, deriv = basis_and_derivative(
