@@ -651,3 +651,31 @@ def test_compiled_layers_of_every_basis_equal_eager():
         (grad,) = torch.autograd.grad(got.square().sum(), compiled_x)
         torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
         torch.testing.assert_close(grad, want_grad, rtol=0, atol=1e-12)
+
+
+@needs_kernels
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fourier_kernels_stay_finite_far_outside_the_range(dtype):
+    # Beyond the vector reduction's range (|z| > 1e5 in float32, 1e9 in float64) the
+    # kernels take the C library's sin and cos: the reduction alone gave NaN at 1e30.
+    layer = KANLinear(3, 2, basis="fourier", grid_size=4).to(dtype)
+    x = torch.tensor([[1e30, -3e12, 0.25], [7e6, 2e10, -1e20]], dtype=dtype)
+    options = _kernels.KernelOptions(0, True, False, basis=layer._basis_id, num_bases=8).packed()
+    block = torch.ops.graphkan.kan_features(x, layer.grid, False, options)
+    planes = block.view(2, 8, 3)  # planes 0-3: cos(k z), 4-7: sin(k z), k = 1..4
+    assert torch.isfinite(planes).all() and (planes.abs() <= 1 + 1e-6).all()
+    a, b = layer.grid[:, 0].double(), layer.grid[:, 1].double()
+    z = ((x.double() - (a + b) / 2) * (2 / (b - a))).to(dtype).double()  # the kernel's z
+    torch.testing.assert_close(planes[:, 0].double(), torch.cos(z), rtol=0, atol=1e-6)
+    torch.testing.assert_close(planes[:, 4].double(), torch.sin(z), rtol=0, atol=1e-6)
+    # the input gradient through them is finite too, and +-inf still gives NaN
+    grad = torch.ones_like(block)
+    grad_x = torch.ops.graphkan.kan_features_grad_x(x, layer.grid, grad, False, options)
+    assert torch.isfinite(grad_x).all()
+    inf = torch.tensor([[float("inf"), 0.0, 0.0]], dtype=dtype)
+    assert (
+        torch.ops.graphkan.kan_features(inf, layer.grid, False, options)
+        .view(8, 3)[:, 0]
+        .isnan()
+        .all()
+    )

@@ -506,3 +506,22 @@ def test_refitted_coefficients_are_a_contiguous_parameter_lbfgs_can_step(refit):
     before = closure().item()
     optimizer.step(closure)
     assert closure().item() < before
+
+
+@pytest.mark.parametrize("uniform", [True, False])
+@pytest.mark.parametrize("order", [1, 3, 4])
+def test_a_nan_input_makes_every_function_of_it_nan(uniform, order):
+    # As scipy's BSpline (NaN in every column of the design matrix) and on both backends:
+    # the torch path once set NaN only in the k + 1 functions of the clamped span index.
+    layer = KANLinear(2, 3, grid_size=4, spline_order=order).double()
+    if not uniform:
+        layer.update_grid(torch.randn(64, 2, dtype=torch.float64))
+    n = layer.spline_weight.size(-1)
+    knots = layer.grid[0].numpy()
+    assert np.isnan(BSpline(knots, np.eye(n), order)(np.nan)).all()
+    x = torch.tensor([[float("nan"), 0.1], [0.2, -0.3]], dtype=torch.float64, requires_grad=True)
+    layer(x).sum().backward()
+    grad = layer.spline_weight.grad  # (out, in, n)
+    assert grad[:, 0].isnan().all()  # every function of the NaN input
+    assert torch.isfinite(grad[:, 1]).all()
+    assert x.grad[0, 0].isnan() and torch.isfinite(x.grad[1]).all()

@@ -568,6 +568,8 @@ enum BasisId { kBSpline = 0, kRbf = 1, kChebyshev = 2, kFourier = 3 };
 
 // sin and cos of every lane: v = q pi/2 + r, |r| <= pi/4, by a three-part pi/2 (accurate
 // for |v| up to about 1e5 in float32 and 1e9 in float64), then the quadrant q mod 4.
+// Lanes beyond that (a Fourier input far outside its range, unclamped) go through the C
+// library, whose reduction is exact: the vector reduction made them NaN (1e30, say).
 template <typename T, int L>
 inline __attribute__((always_inline)) void vsincos(Vec<T, L> v, Vec<T, L>* sin_out,
                                                    Vec<T, L>* cos_out) {
@@ -606,6 +608,16 @@ inline __attribute__((always_inline)) void vsincos(Vec<T, L> v, Vec<T, L>* sin_o
   const V sin_v = odd ? c : s, cos_v = odd ? s : c;
   *sin_out = sin_neg ? -sin_v : sin_v;
   *cos_out = cos_neg ? -cos_v : cos_v;
+  const T limit = dbl ? T(1e9) : T(1e5);
+  const IVec<T, L> far = (v > limit) | (v < -limit);  // false for NaN, true for +-inf
+  typename IntOf<T>::type any_far = 0;
+  for (int l = 0; l < L; ++l) any_far |= far[l];
+  if (any_far != 0)
+    for (int l = 0; l < L; ++l)
+      if (far[l] != 0) {
+        (*sin_out)[l] = std::sin(v[l]);
+        (*cos_out)[l] = std::cos(v[l]);
+      }
 }
 
 // Per-feature constants of a non-B-spline basis, padded to whole vectors: the range

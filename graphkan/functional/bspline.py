@@ -338,6 +338,11 @@ def basis_and_derivative(
         deriv = torch.where(keep, deriv, 0.0) if deriv is not None else None
     dense = dense_from_local(first, local, num_bases) if values else None
     dense_deriv = dense_from_local(first, deriv, num_bases) if deriv is not None else None
+    # A NaN input has no span: all its functions are NaN (as scipy's BSpline and the C++
+    # kernels give), not only the k + 1 that the clamped span index would pick.
+    nan = x.isnan().unsqueeze(-1)
+    dense = torch.where(nan, torch.nan, dense) if dense is not None else None
+    dense_deriv = torch.where(nan, torch.nan, dense_deriv) if dense_deriv is not None else None
     return dense, dense_deriv
 
 
