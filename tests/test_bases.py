@@ -679,3 +679,20 @@ def test_fourier_kernels_stay_finite_far_outside_the_range(dtype):
         .isnan()
         .all()
     )
+
+
+@pytest.mark.parametrize("basis", OTHER)
+def test_update_grid_in_float32_leaves_coefficients_float32_can_use(basis):
+    # The refit is solved in float64 and stored in the layer's dtype. Directions the data
+    # resolves below float32's precision are dropped: kept, a Fourier basis of 12
+    # frequencies got coefficients of 6e8 whose float32 sums came out 600x off.
+    torch.manual_seed(0)
+    layer = KANLinear(4, 3, grid_size=12, basis=basis)
+    x = torch.randn(500, 4) * 0.6
+    before = layer(x).detach()
+    layer.update_grid(x)
+    after = layer(x).detach()
+    exact = layer.double()(x.double()).detach()  # the same stored coefficients, in float64
+    scale = before.abs().max()
+    assert (after.double() - exact).abs().max() <= 1e-4 * scale
+    assert (after - before).abs().max() <= 0.5 * scale  # still the layer's function

@@ -414,7 +414,10 @@ class KANLinear(torch.nn.Module):
         old = self._spline_values(points, self.grid.double(), self.spline_weight.double())
         basis = self.basis_values(points, new_grid, num_bases)
         design = basis.permute(1, 0, 2)  # (in, rows, n)
-        return _min_norm_lstsq(design, old).permute(2, 0, 1)  # (out, in, n)
+        # Solved in float64, stored in the layer's dtype: directions the data pins down
+        # less precisely than that dtype resolves are dropped (see _min_norm_lstsq).
+        precision = torch.finfo(self.spline_weight.dtype).eps
+        return _min_norm_lstsq(design, old, precision).permute(2, 0, 1)  # (out, in, n)
 
     @torch.no_grad()
     def update_grid(self, x: Tensor, margin: float = 0.01) -> None:
@@ -794,15 +797,20 @@ def _autocast_dtype(x: Tensor) -> torch.dtype | None:
     return torch.get_autocast_dtype(device_type)
 
 
-def _min_norm_lstsq(design: Tensor, target: Tensor) -> Tensor:
+def _min_norm_lstsq(design: Tensor, target: Tensor, precision: float | None = None) -> Tensor:
     """The minimum-norm least-squares solution of ``design @ X = target`` (batched), by SVD.
 
     Rank-revealing like LAPACK's gelsd (spans without data get a zero fit instead of
     noise), and it runs on every device: torch's CUDA lstsq offers only the QR driver,
-    which assumes full rank.
+    which assumes full rank. Singular values below ``precision`` (default: the design's
+    own epsilon) times the largest times ``max(rows, n)`` count as zero. A solution that
+    will be stored in float32 needs float32's epsilon there: a Fourier basis of 12
+    frequencies refitted to 500 points kept directions at 1e-10 of the largest, whose
+    coefficients (6e8) cancel in float64 but left float32 outputs 600x off.
     """
     u, sigma, vh = torch.linalg.svd(design, full_matrices=False)
     finfo = torch.finfo(sigma.dtype)
-    cutoff = sigma.amax(dim=-1, keepdim=True) * finfo.eps * max(design.shape[-2:])
+    relative = finfo.eps if precision is None else max(precision, finfo.eps)
+    cutoff = sigma.amax(dim=-1, keepdim=True) * relative * max(design.shape[-2:])
     inverse = torch.where(sigma > cutoff, 1.0 / sigma.clamp_min(finfo.tiny), 0.0)
     return vh.mT @ (inverse.unsqueeze(-1) * (u.mT @ target))
