@@ -443,6 +443,12 @@ class KANLinear(torch.nn.Module):
         range :math:`[a, b]` becomes the widened data range; the coefficients are refitted
         by least squares in the same way.
 
+        The fit is solved in float64 and keeps only the directions that the data resolve
+        to the layer's own precision (singular values below its dtype's epsilon times the
+        largest, times the design's size, count as zero), so that the stored coefficients
+        do not rely on cancellations their dtype cannot carry (ill-conditioned Fourier
+        fits reached coefficients of 1e8).
+
         Args:
             x (torch.Tensor): Data of shape ``(..., in_features)``.
             margin (float, optional): Widening of the data range (default: ``0.01``).
