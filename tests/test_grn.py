@@ -208,3 +208,20 @@ def test_on_every_device(device):
     torch.testing.assert_close(out.cpu(), expected)
     out.sum().backward()
     assert xd.grad.device == xd.device
+
+
+@pytest.mark.parametrize("shape", [(0, 4), (3, 0, 4)])
+def test_a_graph_without_nodes(shape):
+    # An empty mini-batch (or B graphs of 0 nodes) passes through as an empty output with
+    # zero gradients; the dense layout once failed on amax over its empty node dimension.
+    grn = GRN(4)
+    torch.nn.init.normal_(grn.gamma)
+    x = torch.randn(shape, requires_grad=True)
+    out = grn(x)
+    assert out.shape == shape
+    out.sum().backward()
+    assert x.grad.shape == shape
+    assert grn.gamma.grad is not None and not grn.gamma.grad.any()
+    # the same as the batch-vector layout with no nodes
+    flat = torch.randn(0, 4)
+    assert grn(flat, torch.empty(0, dtype=torch.long)).shape == (0, 4)

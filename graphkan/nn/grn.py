@@ -105,7 +105,10 @@ class GRN(torch.nn.Module):
         compute = torch.promote_types(torch.promote_types(x.dtype, self.gamma.dtype), torch.float32)
         work = x.to(compute)
         if batch is None:
-            peak = _safe_scale(work.abs().amax(dim=-2, keepdim=True))  # (..., 1, C)
+            if work.size(-2) == 0:  # no nodes (amax over an empty dimension would fail)
+                peak = work.new_ones(*work.shape[:-2], 1, self.channels)
+            else:
+                peak = _safe_scale(work.abs().amax(dim=-2, keepdim=True))  # (..., 1, C)
             squares = (work / peak).square().sum(dim=-2, keepdim=True)
             response = peak * _root(squares)
             scale = response / (response.mean(dim=-1, keepdim=True) + self.eps)
