@@ -655,9 +655,10 @@ def test_compiled_layers_of_every_basis_equal_eager():
 
 @needs_kernels
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_fourier_kernels_stay_finite_far_outside_the_range(dtype):
+def test_fourier_kernels_stay_finite_far_outside_the_range(isa, dtype):
     # Beyond the vector reduction's range (|z| > 1e5 in float32, 1e9 in float64) the
-    # kernels take the C library's sin and cos: the reduction alone gave NaN at 1e30.
+    # kernels take the C library's sin and cos (on every vector variant: the test for such
+    # lanes is a movemask on x86): the reduction alone gave NaN at 1e30.
     layer = KANLinear(3, 2, basis="fourier", grid_size=4).to(dtype)
     x = torch.tensor([[1e30, -3e12, 0.25], [7e6, 2e10, -1e20]], dtype=dtype)
     options = _kernels.KernelOptions(0, True, False, basis=layer._basis_id, num_bases=8).packed()

@@ -568,8 +568,34 @@ enum BasisId { kBSpline = 0, kRbf = 1, kChebyshev = 2, kFourier = 3 };
 
 // sin and cos of every lane: v = q pi/2 + r, |r| <= pi/4, by a three-part pi/2 (accurate
 // for |v| up to about 1e5 in float32 and 1e9 in float64), then the quadrant q mod 4.
-// Lanes beyond that (a Fourier input far outside its range, unclamped) go through the C
-// library, whose reduction is exact: the vector reduction made them NaN (1e30, say).
+// Lanes beyond that (a Fourier input far outside its range, unclamped: the reduction
+// alone gave NaN at 1e30) go through the C library, whose reduction is exact, in a cold
+// function: the test costs one compare and a movemask per chunk.
+// Whether any lane of a comparison mask is set: one movemask on x86, a loop elsewhere.
+template <typename T, int L>
+inline __attribute__((always_inline)) bool any_lane(IVec<T, L> mask) {
+#if defined(__x86_64__) && defined(__GNUC__)
+  const Vec<T, L> bits = reinterpret_cast<Vec<T, L>&>(mask);
+  if constexpr (sizeof(T) == 4 && L == 8) return __builtin_ia32_movmskps256(bits) != 0;
+  else if constexpr (sizeof(T) == 8 && L == 4) return __builtin_ia32_movmskpd256(bits) != 0;
+  else if constexpr (sizeof(T) == 4 && L == 4) return __builtin_ia32_movmskps(bits) != 0;
+  else if constexpr (sizeof(T) == 8 && L == 2) return __builtin_ia32_movmskpd(bits) != 0;
+#endif
+  typename IntOf<T>::type any = 0;
+  for (int l = 0; l < L; ++l) any |= mask[l];
+  return any != 0;
+}
+
+// sin and cos of the lanes with a nonzero value (the others keep theirs), by the C library.
+template <typename T>
+__attribute__((noinline, cold)) void sincos_far(const T* v, T* sines, T* cosines, int lanes) {
+  for (int l = 0; l < lanes; ++l)
+    if (v[l] != T(0)) {
+      sines[l] = std::sin(v[l]);
+      cosines[l] = std::cos(v[l]);
+    }
+}
+
 template <typename T, int L>
 inline __attribute__((always_inline)) void vsincos(Vec<T, L> v, Vec<T, L>* sin_out,
                                                    Vec<T, L>* cos_out) {
@@ -610,14 +636,19 @@ inline __attribute__((always_inline)) void vsincos(Vec<T, L> v, Vec<T, L>* sin_o
   *cos_out = cos_neg ? -cos_v : cos_v;
   const T limit = dbl ? T(1e9) : T(1e5);
   const IVec<T, L> far = (v > limit) | (v < -limit);  // false for NaN, true for +-inf
-  typename IntOf<T>::type any_far = 0;
-  for (int l = 0; l < L; ++l) any_far |= far[l];
-  if (any_far != 0)
-    for (int l = 0; l < L; ++l)
-      if (far[l] != 0) {
-        (*sin_out)[l] = std::sin(v[l]);
-        (*cos_out)[l] = std::cos(v[l]);
-      }
+  if (__builtin_expect(any_lane<T, L>(far), 0)) {
+    T values[L], sines[L], cosines[L];
+    for (int l = 0; l < L; ++l) {
+      values[l] = far[l] != 0 ? v[l] : T(0);
+      sines[l] = (*sin_out)[l];
+      cosines[l] = (*cos_out)[l];
+    }
+    sincos_far<T>(values, sines, cosines, L);
+    for (int l = 0; l < L; ++l) {
+      (*sin_out)[l] = sines[l];
+      (*cos_out)[l] = cosines[l];
+    }
+  }
 }
 
 // Per-feature constants of a non-B-spline basis, padded to whole vectors: the range
