@@ -566,16 +566,11 @@ inline __attribute__((always_inline)) Vec<T, L> knot_chunk(
 // polynomial, sin / cos by reduction modulo pi/2), within a few ulps of the C library's.
 enum BasisId { kBSpline = 0, kRbf = 1, kChebyshev = 2, kFourier = 3 };
 
-// sin and cos of every lane: v = q pi/2 + r, |r| <= pi/4, by a three-part pi/2 (accurate
-// for |v| up to about 1e5 in float32 and 1e9 in float64), then the quadrant q mod 4.
-// Lanes beyond that (a Fourier input far outside its range, unclamped: the reduction
-// alone gave NaN at 1e30) go through the C library, whose reduction is exact, in a cold
-// function: the test costs one compare and a movemask per chunk.
 // Whether any lane of a comparison mask is set: one movemask on x86, a loop elsewhere.
 template <typename T, int L>
 inline __attribute__((always_inline)) bool any_lane(IVec<T, L> mask) {
 #if defined(__x86_64__) && defined(__GNUC__)
-  const Vec<T, L> bits = reinterpret_cast<Vec<T, L>&>(mask);
+  const Vec<T, L> bits = __builtin_bit_cast(Vec<T, L>, mask);
   if constexpr (sizeof(T) == 4 && L == 8) return __builtin_ia32_movmskps256(bits) != 0;
   else if constexpr (sizeof(T) == 8 && L == 4) return __builtin_ia32_movmskpd256(bits) != 0;
   else if constexpr (sizeof(T) == 4 && L == 4) return __builtin_ia32_movmskps(bits) != 0;
@@ -596,6 +591,11 @@ __attribute__((noinline, cold)) void sincos_far(const T* v, T* sines, T* cosines
     }
 }
 
+// sin and cos of every lane: v = q pi/2 + r, |r| <= pi/4, by a three-part pi/2 (accurate
+// for |v| up to about 1e5 in float32 and 1e9 in float64), then the quadrant q mod 4.
+// Lanes beyond that (a Fourier input far outside its range, unclamped: the reduction
+// alone gave NaN at 1e30) go through the C library, whose reduction is exact, in a cold
+// function: the test costs one compare and a movemask per chunk.
 template <typename T, int L>
 inline __attribute__((always_inline)) void vsincos(Vec<T, L> v, Vec<T, L>* sin_out,
                                                    Vec<T, L>* cos_out) {
