@@ -581,13 +581,16 @@ inline __attribute__((always_inline)) bool any_lane(IVec<T, L> mask) {
   return any != 0;
 }
 
-// sin and cos of the lanes with a nonzero value (the others keep theirs), by the C library.
-template <typename T>
-__attribute__((noinline, cold)) void sincos_far(const T* v, T* sines, T* cosines, int lanes) {
-  for (int l = 0; l < lanes; ++l)
-    if (v[l] != T(0)) {
-      sines[l] = std::sin(v[l]);
-      cosines[l] = std::cos(v[l]);
+// sin and cos of the lanes set in `far` (the others keep theirs), by the C library. All
+// by pointer: this function is compiled for the baseline ISA, and passing 256-bit vectors
+// by value between it and an AVX2 caller would not agree on the calling convention.
+template <typename T, int L>
+__attribute__((noinline, cold)) void sincos_far(const Vec<T, L>* v, const IVec<T, L>* far,
+                                                Vec<T, L>* sines, Vec<T, L>* cosines) {
+  for (int l = 0; l < L; ++l)
+    if ((*far)[l] != 0) {
+      (*sines)[l] = std::sin((*v)[l]);
+      (*cosines)[l] = std::cos((*v)[l]);
     }
 }
 
@@ -636,19 +639,7 @@ inline __attribute__((always_inline)) void vsincos(Vec<T, L> v, Vec<T, L>* sin_o
   *cos_out = cos_neg ? -cos_v : cos_v;
   const T limit = dbl ? T(1e9) : T(1e5);
   const IVec<T, L> far = (v > limit) | (v < -limit);  // false for NaN, true for +-inf
-  if (__builtin_expect(any_lane<T, L>(far), 0)) {
-    T values[L], sines[L], cosines[L];
-    for (int l = 0; l < L; ++l) {
-      values[l] = far[l] != 0 ? v[l] : T(0);
-      sines[l] = (*sin_out)[l];
-      cosines[l] = (*cos_out)[l];
-    }
-    sincos_far<T>(values, sines, cosines, L);
-    for (int l = 0; l < L; ++l) {
-      (*sin_out)[l] = sines[l];
-      (*cos_out)[l] = cosines[l];
-    }
-  }
+  if (__builtin_expect(any_lane<T, L>(far), 0)) sincos_far<T, L>(&v, &far, sin_out, cos_out);
 }
 
 // Per-feature constants of a non-B-spline basis, padded to whole vectors: the range

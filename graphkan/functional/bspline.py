@@ -331,9 +331,9 @@ def basis_and_derivative(
         first, local, deriv = uniform_local_basis(x, grid, order, derivative=derivative)
     else:
         first, local, deriv, inside = local_basis(x, grid, order, derivative=derivative)
-        # Zero outside [t_0, t_{m-1}], +-inf included (where the recursion met inf * 0),
-        # but NaN stays NaN: a NaN input poisons its features.
-        keep = (inside | x.isnan()).unsqueeze(-1)
+        # Zero outside [t_0, t_{m-1}], +-inf included (where the recursion met inf * 0);
+        # NaN inputs are made NaN below.
+        keep = inside.unsqueeze(-1)
         local = torch.where(keep, local, 0.0)
         deriv = torch.where(keep, deriv, 0.0) if deriv is not None else None
     dense = dense_from_local(first, local, num_bases) if values else None
