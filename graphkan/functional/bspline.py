@@ -287,9 +287,12 @@ def uniform_local_basis(
     return first, values_list, deriv
 
 
-def dense_from_local(first: Tensor, local: Tensor | list[Tensor], num_bases: int) -> Tensor:
+def dense_from_local(
+    first: Tensor, local: Tensor | list[Tensor], num_bases: int, fill: Tensor | None = None
+) -> Tensor:
     """Scatter local values (``(rows, in, k+1)`` or k+1 ``(rows, in)``) into a dense
-    ``(rows, in, num_bases)``.
+    ``(rows, in, num_bases)`` whose other entries are 0, or ``fill`` (rows, in) of their
+    input.
 
     ``first`` may point below 0 or the last ``k`` values past ``num_bases`` ("virtual"
     functions next to the grid's ends): the scatter goes to a buffer with ``k`` spare
@@ -298,7 +301,12 @@ def dense_from_local(first: Tensor, local: Tensor | list[Tensor], num_bases: int
     stacked = torch.stack(local, dim=-1) if isinstance(local, list) else local
     order = stacked.size(-1) - 1
     rows, in_features = first.shape
-    padded = stacked.new_zeros(rows, in_features, num_bases + 2 * order)
+    shape = (rows, in_features, num_bases + 2 * order)
+    if fill is None:
+        padded = stacked.new_zeros(shape)
+    else:  # the buffer made from fill: no pass over the result (1024 x 240 x 14: no slower
+        # than new_zeros, where a torch.where over the result cost about a scatter's time)
+        padded = fill.to(stacked.dtype).unsqueeze(-1).expand(shape).contiguous()
     index = first.unsqueeze(-1) + torch.arange(order, 2 * order + 1, device=first.device)
     # One out-of-place scatter: autograd, double backward and vmap all have rules for it.
     padded = padded.scatter(-1, index, stacked)
@@ -332,17 +340,15 @@ def basis_and_derivative(
     else:
         first, local, deriv, inside = local_basis(x, grid, order, derivative=derivative)
         # Zero outside [t_0, t_{m-1}], +-inf included (where the recursion met inf * 0);
-        # NaN inputs are made NaN below.
-        keep = inside.unsqueeze(-1)
+        # NaN stays NaN: its k + 1 values are scattered over the NaN fill below.
+        keep = (inside | x.isnan()).unsqueeze(-1)
         local = torch.where(keep, local, 0.0)
         deriv = torch.where(keep, deriv, 0.0) if deriv is not None else None
-    dense = dense_from_local(first, local, num_bases) if values else None
-    dense_deriv = dense_from_local(first, deriv, num_bases) if deriv is not None else None
     # A NaN input has no span: all its functions are NaN (as scipy's BSpline and the C++
-    # kernels give), not only the k + 1 that the clamped span index would pick.
-    nan = x.isnan().unsqueeze(-1)
-    dense = torch.where(nan, torch.nan, dense) if dense is not None else None
-    dense_deriv = torch.where(nan, torch.nan, dense_deriv) if dense_deriv is not None else None
+    # kernels give), not only the k + 1 that the clamped span index picks.
+    fill = torch.where(x.isnan(), torch.nan, 0.0)
+    dense = dense_from_local(first, local, num_bases, fill) if values else None
+    dense_deriv = dense_from_local(first, deriv, num_bases, fill) if deriv is not None else None
     return dense, dense_deriv
 
 
