@@ -58,6 +58,20 @@ TILE_ELEMENTS = 1 << 20
 MIN_TILE_ROWS = 64
 
 
+# The local route (KernelSpec.local): B-splines of order >= 1 with at least this many
+# functions per input (G + k) take it, smaller grids the dense block. Read at each spec
+# build (KANLinear._set_spec), so that tests can change it; the measurements behind the
+# value are in benchmarks/kan_grids.py.
+LOCAL_MIN_FUNCTIONS = 16
+
+
+def local_route(order: int, functions: int) -> bool:
+    """Whether a B-spline layer of ``order`` with ``functions`` (``G + k``) B-splines per
+    input computes by the local route: ``k + 1`` coefficient rows per row and input, a
+    cost independent of ``G``, instead of the dense ``(G + k)``-plane block."""
+    return order >= 1 and functions >= LOCAL_MIN_FUNCTIONS
+
+
 class KernelOptions(NamedTuple):
     """The ``int[] options`` of the ``graphkan::*`` operators, field by field: the layout of
     ``Options`` in ``kan_features.cpp`` (``GRAPHKAN_KERNEL_OPTIONS``), the same fields in the
@@ -78,6 +92,7 @@ class KernelOptions(NamedTuple):
     need_bias: bool
     basis: int  # 0 B-splines, 1 rbf, 2 chebyshev, 3 fourier (graphkan.functional.bases)
     num_bases: int  # functions per input of a basis other than B-splines
+    local: bool  # B-splines by the local route: a cost independent of the grid size
 
 
 class KernelSpec(NamedTuple):
@@ -96,6 +111,7 @@ class KernelSpec(NamedTuple):
     silu: bool = False  # the SiLU base branch is plane 0 of the block (fused)
     basis: int = 0  # index in graphkan.functional.bases.BASES
     num_bases: int = 0  # functions per input (G + k B-splines, G rbf, G + 1, 2G)
+    local: bool = False  # B-splines by the local route (see local_route)
 
     def packed(
         self,
@@ -137,6 +153,7 @@ def _pack(
         need_bias=need_bias,
         basis=spec.basis,
         num_bases=spec.num_bases,
+        local=spec.local,
     )
     return tuple(int(value) for value in options)
 
@@ -370,18 +387,23 @@ torch.library.register_fake("graphkan::kan_linear_backward", _fake_backward, lib
 # of its floor, nn.Linear(width * in, out) on the feature block (width = the functions per
 # input, plus the SiLU plane): 2 * rows * out * width * in per product, counted as
 # FlopCounterMode counts addmm / mm (multiply-adds times 2; the basis itself, like every
-# elementwise op, is not counted).
+# elementwise op, is not counted). The local route's width is k + 1 (+ the SiLU plane).
 
 
-def _block_product_flops(x_shape, base_weight_shape, spline_weight_shape) -> int:
+def _block_product_flops(x_shape, base_weight_shape, spline_weight_shape, options) -> int:
     rows = x_shape[0]
     out_features, in_features, num_bases = spline_weight_shape
-    width = num_bases + (1 if base_weight_shape is not None else 0)
+    o = KernelOptions(*options)
+    # The local route multiplies k + 1 coefficient rows per input instead of the G + k planes.
+    functions = o.order + 1 if o.local else num_bases
+    width = functions + (1 if base_weight_shape is not None else 0)
     return 2 * rows * out_features * width * in_features
 
 
-def _forward_flops(x, grid, base_weight, spline_weight, *_, out_shape=None, **__) -> int:
-    return _block_product_flops(x, base_weight, spline_weight)
+def _forward_flops(
+    x, grid, base_weight, spline_weight, spline_scaler, bias, options, *_, out_shape=None, **__
+) -> int:
+    return _block_product_flops(x, base_weight, spline_weight, options)
 
 
 def _backward_flops(
@@ -389,7 +411,7 @@ def _backward_flops(
 ) -> int:
     o = KernelOptions(*options)
     products = int(o.need_x) + int(o.need_base or o.need_spline or o.need_scaler)
-    return products * _block_product_flops(x, base_weight, spline_weight)
+    return products * _block_product_flops(x, base_weight, spline_weight, options)
 
 
 def _register_flop_formulas() -> None:

@@ -39,7 +39,8 @@ namespace {
   X(bool, need_scaler)                                                                   \
   X(bool, need_bias)                                                                     \
   X(int64_t, basis)         /* 0 B-splines, 1 rbf, 2 chebyshev, 3 fourier */             \
-  X(int64_t, num_bases)     /* functions per input of a basis other than B-splines */
+  X(int64_t, num_bases)     /* functions per input of a basis other than B-splines */ \
+  X(bool, local)            /* B-splines by the local route (cost independent of G) */
 
 struct Options {
 #define GRAPHKAN_FIELD(type, name) type name{};
@@ -1376,6 +1377,583 @@ WeightGrads unpack_grad(const torch::Tensor& grad, const torch::Tensor& spline,
 }
 
 // ---------------------------------------------------------------------------------------
+// The local route (options.local, B-splines only): a cost that does not grow with the grid.
+// At any x only k + 1 of an input's G + k B-splines are non-zero, so the spline part of
+// the layer is, per row and input, k + 1 coefficient rows scaled and summed: (k + 1) /
+// (G + k) of the dense block's product (4 % at G = 100, k = 3), and no block at all. The
+// coefficients are packed input-major, (in, P, out) with P = n + 2k rows per input: k
+// zero rows on either side of function i's row k + i, so that the k + 1 rows of span j
+// are rows j .. j + k with no test at the grid ends (the dropped "virtual" functions read
+// zeros). The SiLU branch, the bias and their gradients stay dense products: they do not
+// depend on the grid. Values, spans, NaN and infinities are those of the dense route
+// (generic_features, generic_grad_x: the same `evaluate`).
+
+// One input's span and k + 1 values (and derivatives, zero where the clamp is active: its
+// derivative is zero outside the grid range): kOutside where the splines vanish (x
+// outside the knots, or infinite), kNaN where x is NaN.
+constexpr int32_t kOutside = -1, kNaN = -2;
+
+template <typename T>
+inline __attribute__((always_inline)) int32_t local_eval(const T* t, int64_t m, int k,
+                                                         bool uniform, bool clamp, T xv,
+                                                         T* values, T* derivs) {
+  if (std::isnan(xv)) return kNaN;
+  bool clamped = false;
+  if (clamp) {
+    const T c = std::min(std::max(xv, t[k]), t[m - k - 1]);
+    clamped = c != xv;
+    xv = c;
+  }
+  int64_t j;
+  if (!evaluate(t, m, k, uniform, xv, &j, values, derivs)) return kOutside;
+  if (clamped && derivs != nullptr) std::fill(derivs, derivs + k + 1, T(0));
+  return static_cast<int32_t>(j);
+}
+
+// The loops below visit the coefficients in blocks of inputs of about kLocalBlockBytes,
+// which stay in L2 (1.25 MB per core here) while a tile of rows passes over them; the
+// spans and values of a tile's rows and a block's inputs are computed once into a buffer
+// (kLocalRows rows) and read by the products.
+constexpr int64_t kLocalBlockBytes = int64_t(1) << 19;
+constexpr int64_t kLocalRows = 32;
+// The weight gradient's tiles are larger, about kLocalGradEntries (row, input) pairs: the
+// more rows share a span, the fewer read-modify-writes of its coefficient rows (see
+// local_grad_w_body).
+constexpr int64_t kLocalGradEntries = 8192;
+
+inline int64_t local_grad_rows(int64_t cols, int64_t outs = 0, int64_t bytes = 4) {
+  const int64_t rows = kLocalGradEntries / std::max<int64_t>(cols, 1);
+  // and a tile of output gradients of at most kLocalBlockBytes / 2
+  const int64_t cap = outs > 0 ? (kLocalBlockBytes / 2) / (outs * bytes) : rows;
+  return std::max<int64_t>(kLocalRows, std::min(rows, cap));
+}
+
+inline int64_t local_block(int64_t P, int64_t outs, int64_t bytes, int64_t in, int64_t parts) {
+  const int64_t fit = std::max<int64_t>(1, kLocalBlockBytes / std::max<int64_t>(P * outs * bytes, 1));
+  return std::max<int64_t>(1, std::min(fit, (in + parts - 1) / parts));
+}
+
+struct LocalGeometry {
+  int64_t in, m, k, P, outs;
+  bool uniform, clamp;
+};
+
+// Spans (and values, and derivatives) of the rows [r0, r1) and inputs [i0, i1) into the
+// tile buffers, laid out (row, input[, q]) with `cols` = i1 - i0 inputs per row.
+template <typename T, int K1>
+inline __attribute__((always_inline)) void local_tile(const T* x, const T* grid, int64_t r0,
+                                                     int64_t r1, int64_t i0, int64_t i1,
+                                                     const LocalGeometry& g, int32_t* span,
+                                                     T* values, T* derivs) {
+  const int64_t cols = i1 - i0;
+  for (int64_t r = r0; r < r1; ++r)
+    for (int64_t p = i0; p < i1; ++p) {
+      const int64_t at = (r - r0) * cols + (p - i0);
+      span[at] = local_eval(grid + p * g.m, g.m, K1 - 1, g.uniform, g.clamp, x[r * g.in + p],
+                            values + at * K1, derivs != nullptr ? derivs + at * K1 : derivs);
+    }
+}
+
+// y[c] += sum_e sum_q values[e, q] wl[i0 + e, span[e] + q, c] for the V * L outputs at y
+// (V vectors of L lanes held in registers over every input of the list; V = 1 and the
+// scalar tail cover the rest of a row).
+template <typename T, int L, int K1, int V>
+inline __attribute__((always_inline)) void local_chunk(const int32_t* span, const T* values,
+                                                      const T* wl, T* y, int64_t i0,
+                                                      int64_t cols, int64_t P, int64_t outs) {
+  Vec<T, L> acc[V];
+  for (int v = 0; v < V; ++v) acc[v] = load<T, L>(y + v * L);
+  for (int64_t e = 0; e < cols; ++e) {
+    const int32_t j = span[e];
+    if (j < 0) continue;
+    // One pointer per coefficient row, stepped by `outs`, and constant displacements:
+    // with the 16 offsets q * outs + v * L precomputed, GCC spilled them to the stack and
+    // the loop spent more instructions on addresses than on products.
+    const T* w = wl + ((i0 + e) * P + j) * outs;
+    const T* b = values + e * K1;
+    for (int q = 0; q < K1; ++q, w += outs) {
+      const T bq = b[q];
+      for (int v = 0; v < V; ++v) acc[v] += bq * load<T, L>(w + v * L);
+    }
+  }
+  for (int v = 0; v < V; ++v) store<T, L>(y + v * L, acc[v]);
+}
+
+template <typename T, int K1>
+inline __attribute__((always_inline)) void local_tail(const int32_t* span, const T* values,
+                                                     const T* wl, T* y, int64_t i0, int64_t cols,
+                                                     int64_t P, int64_t outs, int64_t count) {
+  for (int64_t e = 0; e < cols; ++e) {
+    const int32_t j = span[e];
+    if (j < 0) continue;
+    const T* w = wl + ((i0 + e) * P + j) * outs;
+    const T* b = values + e * K1;
+    for (int64_t c = 0; c < count; ++c) {
+      T sum = T(0);
+      for (int q = 0; q < K1; ++q) sum += b[q] * w[q * outs + c];
+      y[c] += sum;
+    }
+  }
+}
+
+// The forward's spline part for the rows [begin, end) and the inputs [i0, i1), whose
+// packed coefficients `wb` (i1 - i0, P, out) an L2-sized block holds.
+template <typename T, int L, int K1>
+inline __attribute__((always_inline)) void local_forward_body(
+    const T* x, const T* grid, const T* wb, T* y, int64_t begin, int64_t end, int64_t i0,
+    int64_t i1, const LocalGeometry& g, int32_t* span, T* values) {
+  constexpr int V = 4;
+  const int64_t outs = g.outs, cols = i1 - i0;
+  for (int64_t r0 = begin; r0 < end; r0 += kLocalRows) {
+    const int64_t r1 = std::min(end, r0 + kLocalRows);
+    local_tile<T, K1>(x, grid, r0, r1, i0, i1, g, span, values, static_cast<T*>(nullptr));
+    for (int64_t r = r0; r < r1; ++r) {
+      const int32_t* s = span + (r - r0) * cols;
+      const T* v = values + (r - r0) * cols * K1;
+      T* yr = y + r * outs;
+      int64_t o = 0;
+      for (; o + V * L <= outs; o += V * L)
+        local_chunk<T, L, K1, V>(s, v, wb + o, yr + o, 0, cols, g.P, outs);
+      for (; o + L <= outs; o += L) local_chunk<T, L, K1, 1>(s, v, wb + o, yr + o, 0, cols, g.P, outs);
+      if (o < outs) local_tail<T, K1>(s, v, wb + o, yr + o, 0, cols, g.P, outs, outs - o);
+    }
+  }
+}
+
+// The sum of a vector's lanes, halving (a lane-by-lane loop cost about 40 cycles per input).
+template <typename T, int L>
+inline __attribute__((always_inline)) T horizontal_sum(Vec<T, L> v) {
+  if constexpr (L == 1) {
+    return v[0];
+  } else {
+    Vec<T, L / 2> low, high;
+    __builtin_memcpy(&low, &v, sizeof(low));
+    __builtin_memcpy(&high, reinterpret_cast<const char*>(&v) + sizeof(low), sizeof(high));
+    return horizontal_sum<T, L / 2>(low + high);
+  }
+}
+
+// sum_c g[c] sum_q d[q] w[q * outs + c]: the derivative-weighted sum of an input's k + 1
+// coefficient rows against a row's output gradient, two vector accumulators.
+template <typename T, int L, int K1>
+inline __attribute__((always_inline)) T local_dot(const T* w, const T* d, const T* gr,
+                                                 int64_t outs) {
+  Vec<T, L> acc[2] = {};
+  int64_t c = 0;
+  T dq[K1];
+  for (int q = 0; q < K1; ++q) dq[q] = d[q];
+  for (; c + L <= outs; c += L) {
+    const T* wq = w + c;
+    Vec<T, L> comb = dq[0] * load<T, L>(wq);
+    for (int q = 1; q < K1; ++q) {
+      wq += outs;
+      comb += dq[q] * load<T, L>(wq);
+    }
+    acc[(c / L) & 1] += comb * load<T, L>(gr + c);
+  }
+  T dot = horizontal_sum<T, L>(acc[0] + acc[1]);
+  for (; c < outs; ++c) {
+    T comb = T(0);
+    for (int q = 0; q < K1; ++q) comb += d[q] * w[q * outs + c];
+    dot += comb * gr[c];
+  }
+  return dot;
+}
+
+// acc[q] = sum over the rows of one span of values[r, q] g[r] for the V * L outputs at
+// c, added to the span's k + 1 coefficient rows at dst: one read-modify-write of the
+// gradient per span and tile instead of one per row.
+template <typename T, int L, int K1, int V>
+inline __attribute__((always_inline)) void local_group(const int32_t* rows, int64_t count,
+                                                      const T* values, int64_t stride,
+                                                      const T* grad, T* dst, int64_t outs,
+                                                      int64_t c) {
+  Vec<T, L> acc[K1][V] = {};
+  for (int64_t a = 0; a < count; ++a) {
+    const int32_t r = rows[a];
+    const T* b = values + r * stride;
+    const T* gr = grad + r * outs + c;
+    for (int v = 0; v < V; ++v) {
+      const Vec<T, L> gv = load<T, L>(gr + v * L);
+      for (int q = 0; q < K1; ++q) acc[q][v] += b[q] * gv;
+    }
+  }
+  T* d = dst + c;
+  for (int q = 0; q < K1; ++q, d += outs)
+    for (int v = 0; v < V; ++v) store<T, L>(d + v * L, load<T, L>(d + v * L) + acc[q][v]);
+}
+
+// The backward's spline part for the inputs [i0, i1) and the rows [r0, r1), both
+// gradients in one pass over each tile's spans, values and derivatives:
+//   grad_x[r, p] = sum_q B'_{j-k+q}(x) <wb[p - i0, j + q], g[r]>   (when grad_x != null)
+//   grad_wl[p - i0, j + q] += B_{j-k+q}(x[r, p]) g[r]              (when grad_wl != null)
+// with `wb` the block's packed coefficients and `grad_wl` its packed gradient, both
+// (i1 - i0, P, out). NaN inputs: grad_x NaN, and nan[p] set (the whole block's gradient
+// becomes NaN, as the dense product of NaN features gives). The rows of a tile are
+// grouped by span (a counting sort): a span's k + 1 coefficient rows stay in L1 while
+// its rows pass, and its gradient rows are read and written once per tile.
+template <typename T, int L, int K1>
+inline __attribute__((always_inline)) void local_backward_body(
+    const T* x, const T* grid, const T* wb, const T* grad, T* grad_x, T* grad_wl,
+    uint8_t* nan, int64_t r0, int64_t r1, int64_t i0, int64_t i1, const LocalGeometry& g,
+    int32_t* span, T* values, T* derivs) {
+  constexpr int V = 2;
+  const int64_t outs = g.outs, cols = i1 - i0;
+  thread_local std::vector<int32_t> starts, sorted;
+  const int64_t tile = local_grad_rows(cols, outs, sizeof(T));
+  starts.resize(g.P + 1);
+  sorted.resize(tile);
+  for (int64_t t0 = r0; t0 < r1; t0 += tile) {
+    const int64_t t1 = std::min(r1, t0 + tile), count = t1 - t0;
+    local_tile<T, K1>(x, grid, t0, t1, i0, i1, g, span, values,
+                      grad_x != nullptr ? derivs : static_cast<T*>(nullptr));
+    const T* tile_grad = grad + t0 * outs;
+    for (int64_t e = 0; e < cols; ++e) {
+      // Counting sort of the tile's rows (tile-relative) by span.
+      std::fill(starts.begin(), starts.end(), 0);
+      for (int64_t r = 0; r < count; ++r) {
+        const int32_t j = span[r * cols + e];
+        if (j >= 0) {
+          ++starts[j + 1];
+        } else {
+          if (j == kNaN) nan[i0 + e] = 1;
+          if (grad_x != nullptr)
+            grad_x[(t0 + r) * g.in + i0 + e] =
+                j == kNaN ? std::numeric_limits<T>::quiet_NaN() : T(0);
+        }
+      }
+      for (int64_t j = 0; j < g.P; ++j) starts[j + 1] += starts[j];
+      const int64_t placed = starts[g.P];
+      for (int64_t r = 0; r < count; ++r) {
+        const int32_t j = span[r * cols + e];
+        if (j >= 0) sorted[starts[j]++] = static_cast<int32_t>(r);
+      }
+      // starts[j] is now the end of span j's rows.
+      const T* tile_values = values + e * K1;
+      int64_t a = 0;
+      while (a < placed) {
+        const int32_t j = span[sorted[a] * cols + e];
+        const int64_t b = starts[j];
+        if (grad_x != nullptr) {
+          const T* w = wb + (e * g.P + j) * outs;
+          for (int64_t i = a; i < b; ++i) {
+            const int64_t r = sorted[i];
+            grad_x[(t0 + r) * g.in + i0 + e] =
+                local_dot<T, L, K1>(w, derivs + (r * cols + e) * K1, tile_grad + r * outs, outs);
+          }
+        }
+        if (grad_wl != nullptr) {
+          T* dst = grad_wl + (e * g.P + j) * outs;
+          int64_t c = 0;
+          for (; c + V * L <= outs; c += V * L)
+            local_group<T, L, K1, V>(sorted.data() + a, b - a, tile_values, cols * K1, tile_grad,
+                                     dst, outs, c);
+          for (; c + L <= outs; c += L)
+            local_group<T, L, K1, 1>(sorted.data() + a, b - a, tile_values, cols * K1, tile_grad,
+                                     dst, outs, c);
+          for (; c < outs; ++c)
+            for (int64_t i = a; i < b; ++i) {
+              const T* v = tile_values + sorted[i] * cols * K1;
+              const T gc = tile_grad[sorted[i] * outs + c];
+              for (int q = 0; q < K1; ++q) dst[q * outs + c] += v[q] * gc;
+            }
+        }
+        a = b;
+      }
+    }
+  }
+}
+
+// The vector variants of the three loops (the same levels as vector_rows), each for the
+// k + 1 = 1..kMaxOrder + 1 values per input as a constant.
+#define GRAPHKAN_LOCAL_VARIANTS(NAME, BODY, PARAMS, ARGS)                              \
+  template <typename T, int K1>                                                         \
+  __attribute__((noinline)) void NAME##_baseline PARAMS {                               \
+    BODY<T, 16 / sizeof(T), K1> ARGS;                                                   \
+  }                                                                                     \
+  GRAPHKAN_LOCAL_X86(NAME, BODY, PARAMS, ARGS)                                           \
+  template <typename T, int K1>                                                         \
+  void NAME##_k PARAMS {                                                                \
+    GRAPHKAN_LOCAL_DISPATCH(NAME, ARGS)                                                 \
+    NAME##_baseline<T, K1> ARGS;                                                        \
+  }                                                                                     \
+  template <typename T>                                                                 \
+  void NAME(int k1, GRAPHKAN_UNPAREN PARAMS) {                                           \
+    switch (k1) {                                                                       \
+      case 1: return NAME##_k<T, 1> ARGS;                                               \
+      case 2: return NAME##_k<T, 2> ARGS;                                               \
+      case 3: return NAME##_k<T, 3> ARGS;                                               \
+      case 4: return NAME##_k<T, 4> ARGS;                                               \
+      case 5: return NAME##_k<T, 5> ARGS;                                               \
+      case 6: return NAME##_k<T, 6> ARGS;                                               \
+      case 7: return NAME##_k<T, 7> ARGS;                                               \
+      default: return NAME##_k<T, 8> ARGS;                                              \
+    }                                                                                   \
+  }
+#define GRAPHKAN_UNPAREN(...) __VA_ARGS__
+static_assert(kMaxOrder + 1 == 8, "GRAPHKAN_LOCAL_VARIANTS has a case per order");
+#ifdef GRAPHKAN_X86
+#define GRAPHKAN_LOCAL_X86(NAME, BODY, PARAMS, ARGS)                                    \
+  template <typename T, int K1>                                                         \
+  __attribute__((target("avx2,fma"), noinline)) void NAME##_avx2 PARAMS {               \
+    BODY<T, 32 / sizeof(T), K1> ARGS;                                                   \
+  }                                                                                     \
+  template <typename T, int K1>                                                         \
+  __attribute__((target("avx512f,avx512vl,avx512dq,avx2,fma"), noinline)) void NAME##_avx512 \
+      PARAMS {                                                                          \
+    BODY<T, 64 / sizeof(T), K1> ARGS;                                                   \
+  }
+#define GRAPHKAN_LOCAL_DISPATCH(NAME, ARGS)                                             \
+  const int level = isa_level();                                                        \
+  if (level == 2) return NAME##_avx512<T, K1> ARGS;                                     \
+  if (level == 1) return NAME##_avx2<T, K1> ARGS;
+#else
+#define GRAPHKAN_LOCAL_X86(NAME, BODY, PARAMS, ARGS)
+#define GRAPHKAN_LOCAL_DISPATCH(NAME, ARGS)
+#endif
+
+GRAPHKAN_LOCAL_VARIANTS(local_forward_rows, local_forward_body,
+                        (const T* x, const T* grid, const T* wb, T* y, int64_t begin,
+                         int64_t end, int64_t i0, int64_t i1, const LocalGeometry& g,
+                         int32_t* span, T* values),
+                        (x, grid, wb, y, begin, end, i0, i1, g, span, values))
+GRAPHKAN_LOCAL_VARIANTS(local_backward_rows, local_backward_body,
+                        (const T* x, const T* grid, const T* wb, const T* grad, T* grad_x,
+                         T* grad_wl, uint8_t* nan, int64_t r0, int64_t r1, int64_t i0,
+                         int64_t i1, const LocalGeometry& g, int32_t* span, T* values,
+                         T* derivs),
+                        (x, grid, wb, grad, grad_x, grad_wl, nan, r0, r1, i0, i1, g, span,
+                         values, derivs))
+#undef GRAPHKAN_LOCAL_VARIANTS
+#undef GRAPHKAN_LOCAL_X86
+#undef GRAPHKAN_LOCAL_DISPATCH
+#undef GRAPHKAN_UNPAREN
+
+// Per-thread tile buffers of the local loops (kept: they are small, and the loops run
+// on every call).
+template <typename T>
+struct LocalBuffers {
+  std::vector<int32_t> span;
+  std::vector<T> values, derivs;
+  void reserve(int64_t cols, int k1) {
+    const int64_t entries = std::max(kLocalRows, local_grad_rows(cols)) * cols;
+    span.resize(entries);
+    values.resize(entries * k1);
+    derivs.resize(entries * k1);
+  }
+};
+
+template <typename T>
+LocalBuffers<T>& local_buffers(int64_t cols, int k1) {
+  thread_local LocalBuffers<T> buffers;
+  buffers.reserve(cols, k1);
+  return buffers;
+}
+
+// The packed coefficients of the inputs [i0, i1), (i1 - i0, P, out), from the splines
+// (out, in, n) and the scaler (out, in), zero-padded: a transpose of each input's
+// (out, n) coefficients, in blocks of kTransposeBlock outputs so that the stores fill
+// whole cache lines (output by output, each store went to another line: 15 ms for the
+// 240 x 103 x 240 coefficients of G = 100, about 4x less blocked). Each block is packed
+// into a per-thread buffer just before the rows pass over it, so the layer keeps no
+// packed copy of its coefficients: the memory of a step does not grow with G beyond the
+// coefficients and their gradient.
+constexpr int64_t kTransposeBlock = 16;
+
+template <typename T>
+void pack_local_block(const T* spline, const T* scaler, T* wb, int64_t i0, int64_t i1,
+                      int64_t outs, int64_t in, int64_t n, int64_t k) {
+  const int64_t P = n + 2 * k, cols = i1 - i0;
+  for (int64_t e = 0; e < cols; ++e) {
+    T* dst = wb + e * P * outs;
+    std::fill(dst, dst + k * outs, T(0));
+    std::fill(dst + (n + k) * outs, dst + P * outs, T(0));
+  }
+  // A block's coefficients of output o are one contiguous run spline[o, i0:i1, :].
+  for (int64_t o0 = 0; o0 < outs; o0 += kTransposeBlock) {
+    const int64_t o1 = std::min(outs, o0 + kTransposeBlock);
+    for (int64_t e = 0; e < cols; ++e) {
+      const int64_t p = i0 + e;
+      T c[kTransposeBlock];
+      for (int64_t o = o0; o < o1; ++o) c[o - o0] = scaler != nullptr ? scaler[o * in + p] : T(1);
+      T* dst = wb + (e * P + k) * outs;
+      for (int64_t i = 0; i < n; ++i)
+        for (int64_t o = o0; o < o1; ++o) dst[i * outs + o] = spline[(o * in + p) * n + i] * c[o - o0];
+    }
+  }
+}
+
+// The splines' and the scaler's gradients of the inputs [i0, i1) from the block's packed
+// gradient (the transpose back, blocked the same way); NaN where nan[p].
+template <typename T>
+void unpack_local_block(const T* gwb, const uint8_t* nan, const T* spline, const T* scaler,
+                        T* grad_spline, T* grad_scaler, int64_t i0, int64_t i1, int64_t outs,
+                        int64_t in, int64_t n, int64_t k) {
+  const int64_t P = n + 2 * k, cols = i1 - i0;
+  const T qnan = std::numeric_limits<T>::quiet_NaN();
+  for (int64_t o0 = 0; o0 < outs; o0 += kTransposeBlock) {
+    const int64_t o1 = std::min(outs, o0 + kTransposeBlock);
+    for (int64_t e = 0; e < cols; ++e) {
+      const int64_t p = i0 + e;
+      const T* src = gwb + (e * P + k) * outs;
+      T c[kTransposeBlock], dc[kTransposeBlock] = {};
+      for (int64_t o = o0; o < o1; ++o) c[o - o0] = scaler != nullptr ? scaler[o * in + p] : T(1);
+      for (int64_t i = 0; i < n; ++i)
+        for (int64_t o = o0; o < o1; ++o) {
+          const T gv = nan[p] ? qnan : src[i * outs + o];
+          const int64_t at = (o * in + p) * n + i;
+          if (grad_spline != nullptr) grad_spline[at] = gv * c[o - o0];
+          dc[o - o0] += gv * spline[at];
+        }
+      if (grad_scaler != nullptr)
+        for (int64_t o = o0; o < o1; ++o) grad_scaler[o * in + p] = dc[o - o0];
+    }
+  }
+}
+
+LocalGeometry local_geometry(const torch::Tensor& x, const torch::Tensor& grid,
+                             const torch::Tensor& spline, const Options& o) {
+  check(x, grid, o);
+  TORCH_CHECK(o.basis == kBSpline, "kan_linear: the local route (options.local) is for "
+              "B-splines, got basis ", o.basis);
+  LocalGeometry g;
+  g.in = x.size(1), g.m = grid.size(1), g.k = o.order, g.outs = spline.size(0);
+  const int64_t n = g.m - g.k - 1;
+  g.P = n + 2 * g.k, g.uniform = o.uniform, g.clamp = o.clamp;
+  TORCH_CHECK(spline.dim() == 3 && spline.size(1) == g.in && spline.size(2) == n &&
+                  spline.scalar_type() == x.scalar_type(),
+              "kan_linear: spline weight (out, ", g.in, ", ", n, ") expected, got ",
+              spline.sizes());
+  return g;
+}
+
+// A thread's buffer for one block of packed coefficients (or of their gradient).
+template <typename T>
+T* local_block_buffer(int64_t elements, int slot) {
+  thread_local std::vector<T> buffers[2];
+  if (int64_t(buffers[slot].size()) < elements) buffers[slot].resize(elements);
+  return buffers[slot].data();
+}
+
+// The SiLU branch's input x * sigmoid(x), the dense route's formula.
+torch::Tensor silu_plane(const torch::Tensor& x) { return x * torch::sigmoid(x); }
+
+// Rows per chunk of the parallel row loops: enough work that a fork and join (and each
+// thread's packing of every block) pays.
+int64_t local_grain(const LocalGeometry& g) {
+  return std::max<int64_t>(kLocalRows, (int64_t(1) << 22) / std::max<int64_t>(g.in * (g.k + 1) * g.outs, 1));
+}
+
+torch::Tensor local_forward(const torch::Tensor& x, const torch::Tensor& grid,
+                            const torch::Tensor& base, const torch::Tensor& spline,
+                            const torch::Tensor& scaler, const std::optional<torch::Tensor>& bias,
+                            const Options& o) {
+  const LocalGeometry g = local_geometry(x, grid, spline, o);
+  check_weights(base, spline, scaler);
+  const int64_t rows = x.size(0), n = g.P - 2 * g.k;
+  torch::Tensor y;
+  if (base.defined())
+    y = bias.has_value() ? torch::addmm(*bias, silu_plane(x), base.t())
+                         : torch::mm(silu_plane(x), base.t());
+  else if (bias.has_value())
+    y = bias->expand({rows, g.outs}).contiguous();
+  else
+    y = torch::zeros({rows, g.outs}, x.options());
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "kan_linear_local", [&] {
+    const scalar_t* xp = x.data_ptr<scalar_t>();
+    const scalar_t* gp = grid.data_ptr<scalar_t>();
+    const scalar_t* sp = spline.data_ptr<scalar_t>();
+    const scalar_t* cp = data_or_null<scalar_t>(scaler);
+    scalar_t* yp = y.data_ptr<scalar_t>();
+    const int64_t block = local_block(g.P, g.outs, sizeof(scalar_t), g.in, 1);
+    at::parallel_for(0, rows, local_grain(g), [&](int64_t begin, int64_t end) {
+      auto& buf = local_buffers<scalar_t>(block, int(g.k) + 1);
+      scalar_t* wb = local_block_buffer<scalar_t>(block * g.P * g.outs, 0);
+      for (int64_t i0 = 0; i0 < g.in; i0 += block) {
+        const int64_t i1 = std::min(g.in, i0 + block);
+        pack_local_block<scalar_t>(sp, cp, wb, i0, i1, g.outs, g.in, n, g.k);
+        local_forward_rows<scalar_t>(int(g.k) + 1, xp, gp, wb, yp, begin, end, i0, i1, g,
+                                     buf.span.data(), buf.values.data());
+      }
+      for (int64_t r = begin; r < end; ++r)
+        for (int64_t p = 0; p < g.in; ++p)
+          if (std::isnan(xp[r * g.in + p])) {
+            std::fill(yp + r * g.outs, yp + (r + 1) * g.outs,
+                      std::numeric_limits<scalar_t>::quiet_NaN());
+            break;
+          }
+    });
+  });
+  return y;
+}
+
+// kan_linear_backward by the local route: the SiLU branch's and the bias's gradients as
+// dense products; the splines' part in one pass split by blocks of inputs, each thread
+// packing its blocks' coefficients, accumulating their gradient over every row in a
+// buffer and unpacking it.
+std::tuple<torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor, torch::Tensor>
+local_backward(const torch::Tensor& grad_out, const torch::Tensor& x, const torch::Tensor& grid,
+               const torch::Tensor& base, const torch::Tensor& spline_in,
+               const torch::Tensor& scaler, const Options& o) {
+  const torch::Tensor spline = spline_in.contiguous();
+  const LocalGeometry g = local_geometry(x, grid, spline, o);
+  check_weights(base, spline, scaler);
+  const int64_t rows = x.size(0), n = g.P - 2 * g.k;
+  const auto empty = torch::empty({0}, x.options());
+  const torch::Tensor grad_bias = o.need_bias ? grad_out.sum(0) : empty;
+  const bool need_scaler = scaler.defined() && o.need_scaler;
+  const bool need_local_w = o.need_spline || need_scaler;
+  const bool has_base = base.defined();
+  torch::Tensor grad_x = empty, grad_base = empty, grad_spline = empty, grad_scaler = empty;
+  if (has_base && o.need_base) grad_base = torch::mm(grad_out.t(), silu_plane(x));
+  if (o.need_x) grad_x = torch::empty_like(x);
+  if (o.need_spline) grad_spline = torch::empty_like(spline);
+  if (need_scaler) grad_scaler = torch::empty_like(scaler);
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "kan_linear_local_backward", [&] {
+    const scalar_t* xp = x.data_ptr<scalar_t>();
+    const scalar_t* gp = grid.data_ptr<scalar_t>();
+    const scalar_t* gout = grad_out.data_ptr<scalar_t>();
+    const scalar_t* sp = spline.data_ptr<scalar_t>();
+    const scalar_t* cp = data_or_null<scalar_t>(scaler);
+    if (o.need_x || need_local_w) {
+      scalar_t* gx = o.need_x ? grad_x.data_ptr<scalar_t>() : nullptr;
+      std::vector<uint8_t> nan(g.in, 0);
+      const int64_t threads = std::max<int64_t>(1, at::get_num_threads());
+      // Half-size blocks: the coefficients, their gradient and a tile of output gradients
+      // share L2 here.
+      const int64_t block = local_block(2 * g.P, g.outs, sizeof(scalar_t), g.in, threads);
+      const int64_t blocks = (g.in + block - 1) / block;
+      const int64_t work = rows * g.in * (g.k + 1) * g.outs;
+      at::parallel_for(0, blocks, work >= (int64_t(1) << 22) ? 1 : blocks,
+                       [&](int64_t begin, int64_t end) {
+        auto& buf = local_buffers<scalar_t>(block, int(g.k) + 1);
+        scalar_t* wb = o.need_x ? local_block_buffer<scalar_t>(block * g.P * g.outs, 0) : nullptr;
+        scalar_t* gwb = need_local_w ? local_block_buffer<scalar_t>(block * g.P * g.outs, 1) : nullptr;
+        for (int64_t b = begin; b < end; ++b) {
+          const int64_t i0 = b * block, i1 = std::min(g.in, i0 + block);
+          if (wb != nullptr) pack_local_block<scalar_t>(sp, cp, wb, i0, i1, g.outs, g.in, n, g.k);
+          if (gwb != nullptr) std::fill(gwb, gwb + (i1 - i0) * g.P * g.outs, scalar_t(0));
+          local_backward_rows<scalar_t>(int(g.k) + 1, xp, gp, wb, gout, gx, gwb, nan.data(), 0,
+                                        rows, i0, i1, g, buf.span.data(), buf.values.data(),
+                                        buf.derivs.data());
+          if (gwb != nullptr)
+            unpack_local_block<scalar_t>(gwb, nan.data(), sp, cp,
+                                         o.need_spline ? grad_spline.data_ptr<scalar_t>() : nullptr,
+                                         need_scaler ? grad_scaler.data_ptr<scalar_t>() : nullptr,
+                                         i0, i1, g.outs, g.in, n, g.k);
+        }
+      });
+    }
+  });
+  if (o.need_x && has_base) {
+    // The SiLU branch's part of the input gradient: (dL/dy w_b) silu'(x).
+    const torch::Tensor s = torch::sigmoid(x);
+    grad_x.add_(torch::mm(grad_out, base) * (s * (1 + x * (1 - s))));
+  }
+  return {grad_x, grad_base, grad_spline, grad_scaler, grad_bias};
+}
+
+// ---------------------------------------------------------------------------------------
 // The whole layer, forward and backward: the same steps as KANFunction in
 // graphkan/nn/_kan_function.py (which the torch fallback uses), without Python between
 // them, which small layers notice. Tiles of rows go through scratch buffers kept per
@@ -1452,6 +2030,9 @@ torch::Tensor kan_linear_forward(const torch::Tensor& x_in, const torch::Tensor&
                                  c10::IntArrayRef options) {
   const Options o = Options::unpack(options);
   const torch::Tensor x = x_in.contiguous(), base = defined_or_undefined(base_in);
+  if (o.local)
+    return local_forward(x, grid, base.defined() ? base.contiguous() : base, spline.contiguous(),
+                         defined_or_undefined(scaler), bias, o);
   const torch::Tensor weight = packed_weight(base, spline.contiguous(), defined_or_undefined(scaler));
   const bool silu = base.defined();
   const int64_t rows = x.size(0), cols = weight.size(1);
@@ -1487,6 +2068,9 @@ kan_linear_backward(const torch::Tensor& grad_out_in, const torch::Tensor& x_in,
   const torch::Tensor grad_out = grad_out_in.contiguous(), x = x_in.contiguous();
   const torch::Tensor spline = spline_in.contiguous();
   const torch::Tensor base = defined_or_undefined(base_in), scaler = defined_or_undefined(scaler_in);
+  if (o.local)
+    return local_backward(grad_out, x, grid, base.defined() ? base.contiguous() : base, spline,
+                          scaler.defined() ? scaler.contiguous() : scaler, o);
   const auto empty = torch::empty({0}, x.options());
   const torch::Tensor grad_bias = o.need_bias ? grad_out.sum(0) : empty;
   const bool need_weight = o.need_base || o.need_spline || o.need_scaler;

@@ -11,6 +11,7 @@ from torch import Tensor
 from torch.nn import Parameter
 from torch.nn.parameter import UninitializedParameter
 
+from graphkan import _kernels
 from graphkan._deploy import refuse_torchscript
 from graphkan._kernels import KernelSpec
 from graphkan.functional import bases as _bases
@@ -336,6 +337,9 @@ class KANLinear(torch.nn.Module):
             silu=isinstance(self.base_activation, torch.nn.SiLU),
             basis=self._basis_id,
             num_bases=self.num_bases,
+            # G + k B-splines per input: the local route from the measured threshold on
+            local=bspline
+            and _kernels.local_route(self.spline_order, grid.size(1) - self.spline_order - 1),
         )
         self._spec_source = (grid, _version(grid), self.out_of_grid, self.base_activation)
 
