@@ -60,9 +60,11 @@ MIN_TILE_ROWS = 64
 
 # The local route (KernelSpec.local): B-splines of order >= 1 with at least this many
 # functions per input (G + k) take it, smaller grids the dense block. Read at each spec
-# build (KANLinear._set_spec), so that tests can change it; the measurements behind the
-# value are in benchmarks/kan_grids.py.
-LOCAL_MIN_FUNCTIONS = 16
+# build (KANLinear._set_spec), so that tests can change it. Measured with
+# benchmarks/kan_grids.py (1024 rows, one thread, training steps): the dense block and the
+# local route break even at about 15 functions on 240 -> 240 layers (G = 12, k = 3: within
+# noise; 17-19 functions: local 25-40 % faster) and about 19-23 on 64 -> 64 layers.
+LOCAL_MIN_FUNCTIONS = 18
 
 
 def local_route(order: int, functions: int) -> bool:

@@ -1463,7 +1463,15 @@ inline __attribute__((always_inline)) void local_chunk(const int32_t* span, cons
                                                       int64_t cols, int64_t P, int64_t outs) {
   Vec<T, L> acc[V];
   for (int v = 0; v < V; ++v) acc[v] = load<T, L>(y + v * L);
+  constexpr int64_t kLine = 64 / sizeof(T);  // values per cache line
   for (int64_t e = 0; e < cols; ++e) {
+    // The rows of an input two ahead, from L2 into L1: without it, each input's first
+    // product waited on its load (a sixth of the loop's samples in perf).
+    if (e + 2 < cols && span[e + 2] >= 0) {
+      const T* ahead = wl + ((i0 + e + 2) * P + span[e + 2]) * outs;
+      for (int q = 0; q < K1; ++q)
+        for (int64_t c = 0; c < V * L; c += kLine) __builtin_prefetch(ahead + q * outs + c);
+    }
     const int32_t j = span[e];
     if (j < 0) continue;
     // One pointer per coefficient row, stepped by `outs`, and constant displacements:
@@ -1536,25 +1544,32 @@ inline __attribute__((always_inline)) T horizontal_sum(Vec<T, L> v) {
 // sum_c g[c] sum_q d[q] w[q * outs + c]: the derivative-weighted sum of an input's k + 1
 // coefficient rows against a row's output gradient, two vector accumulators.
 template <typename T, int L, int K1>
+inline __attribute__((always_inline)) Vec<T, L> local_comb(const T* w, const T* dq, int64_t outs) {
+  Vec<T, L> comb = dq[0] * load<T, L>(w);
+  for (int q = 1; q < K1; ++q) comb += dq[q] * load<T, L>(w + q * outs);
+  return comb;
+}
+
+template <typename T, int L, int K1>
 inline __attribute__((always_inline)) T local_dot(const T* w, const T* d, const T* gr,
                                                  int64_t outs) {
-  Vec<T, L> acc[2] = {};
-  int64_t c = 0;
+  // Two accumulators, unrolled by hand: indexed by (c / L) & 1 they lived on the stack.
+  Vec<T, L> acc0 = {}, acc1 = {};
   T dq[K1];
   for (int q = 0; q < K1; ++q) dq[q] = d[q];
-  for (; c + L <= outs; c += L) {
-    const T* wq = w + c;
-    Vec<T, L> comb = dq[0] * load<T, L>(wq);
-    for (int q = 1; q < K1; ++q) {
-      wq += outs;
-      comb += dq[q] * load<T, L>(wq);
-    }
-    acc[(c / L) & 1] += comb * load<T, L>(gr + c);
+  int64_t c = 0;
+  for (; c + 2 * L <= outs; c += 2 * L) {
+    acc0 += local_comb<T, L, K1>(w + c, dq, outs) * load<T, L>(gr + c);
+    acc1 += local_comb<T, L, K1>(w + c + L, dq, outs) * load<T, L>(gr + c + L);
   }
-  T dot = horizontal_sum<T, L>(acc[0] + acc[1]);
+  if (c + L <= outs) {
+    acc0 += local_comb<T, L, K1>(w + c, dq, outs) * load<T, L>(gr + c);
+    c += L;
+  }
+  T dot = horizontal_sum<T, L>(acc0 + acc1);
   for (; c < outs; ++c) {
     T comb = T(0);
-    for (int q = 0; q < K1; ++q) comb += d[q] * w[q * outs + c];
+    for (int q = 0; q < K1; ++q) comb += dq[q] * w[q * outs + c];
     dot += comb * gr[c];
   }
   return dot;
@@ -1569,8 +1584,11 @@ inline __attribute__((always_inline)) void local_group(const int32_t* rows, int6
                                                       const T* grad, T* dst, int64_t outs,
                                                       int64_t c) {
   Vec<T, L> acc[K1][V] = {};
+  constexpr int64_t kLine = 64 / sizeof(T);
   for (int64_t a = 0; a < count; ++a) {
     const int32_t r = rows[a];
+    if (a + 1 < count)  // the group's rows are scattered over the tile
+      for (int64_t q = 0; q < V * L; q += kLine) __builtin_prefetch(grad + rows[a + 1] * outs + c + q);
     const T* b = values + r * stride;
     const T* gr = grad + r * outs + c;
     for (int v = 0; v < V; ++v) {
@@ -1638,6 +1656,9 @@ inline __attribute__((always_inline)) void local_backward_body(
           const T* w = wb + (e * g.P + j) * outs;
           for (int64_t i = a; i < b; ++i) {
             const int64_t r = sorted[i];
+            if (i + 1 < b)  // the next row's output gradient (rows of a span are scattered)
+              for (int64_t c = 0; c < outs; c += 64 / int64_t(sizeof(T)))
+                __builtin_prefetch(tile_grad + sorted[i + 1] * outs + c);
             grad_x[(t0 + r) * g.in + i0 + e] =
                 local_dot<T, L, K1>(w, derivs + (r * cols + e) * K1, tile_grad + r * outs, outs);
           }
