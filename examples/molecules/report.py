@@ -12,7 +12,13 @@ import statistics
 from pathlib import Path
 from typing import Any
 
-from examples.molecules.compare import accuracy_table, mean_sd, pair_verdicts, summary_markdown
+from examples.molecules.compare import (
+    accuracy_table,
+    cost_table,
+    mean_sd,
+    pair_verdicts,
+    summary_markdown,
+)
 from examples.molecules.files import atomic_write, read_json, write_json
 from examples.molecules.models import ATOM_FEATURES
 
@@ -164,8 +170,10 @@ def _beaten_by_linear(records: list[dict], base: dict[str, Any]) -> str:
     if not lost:
         return "Every target has a model below the linear reference.\n"
     return (
-        "No model beats the linear reference on " + ", ".join(
-            f"{t} (best model {best[t]:.3g}, linear {base['test_mae'][t]:.3g})" for t in lost)
+        "No model beats the linear reference on "
+        + ", ".join(
+            f"{t} (best model {best[t]:.3g}, linear {base['test_mae'][t]:.3g})" for t in lost
+        )
         + ": after 10 epochs on this subset the networks have not learned what the "
         "composition alone gives, so their ranking on these targets measures how fast each "
         "learns to scale with the molecule's size and composition, not chemistry beyond it.\n"
@@ -225,21 +233,27 @@ def _edge_section(results: dict[str, Any], folder: str) -> str:
 PAIRS = (("gin_kan", "gin"), ("gine_kan", "gine"), ("gcn_kan", "gcn"), ("graph_kan", "gcn"))
 
 
-def _seed_caveat(seeds: dict[str, list[int]]) -> str:
+def _seed_caveat(seeds: dict[str, list[int]], planned_seeds: int) -> str:
     """How far the finished seeds go toward a spread."""
     most = max(len(v) for v in seeds.values())
     if most < 2:
         return ("With one seed per model there is no seed spread yet: read the differences "
                 "below as one draw, not as a ranking.")  # fmt: skip
+    if min(len(v) for v in seeds.values()) >= planned_seeds:
+        return f"Every model has its {planned_seeds} seeds: the sds below are the seed spread."
+    if most >= planned_seeds:
+        fewer = ", ".join(f"`{m}` ({len(v)})" for m, v in seeds.items() if len(v) < most)
+        return (f"The sds of the models with all {most} seeds are the seed spread; those with "
+                f"fewer seeds so far ({fewer}) are a first estimate.")  # fmt: skip
     return (f"With at most {most} seeds per model the sds below are a first estimate of the "
             "spread, not the 3-seed one; the per-seed differences below show whether a pair's "
             "order holds on every finished seed.")  # fmt: skip
 
 
-def _full_section(results_dir: Path) -> tuple[str, bool]:
-    """The full preset's runs on the random split, finished or not (``full-random/``):
-    the section and whether there was anything to show."""
-    path = results_dir / "full-random" / "results.json"
+def _full_section(results_dir: Path, split: str) -> tuple[str, bool]:
+    """The full preset's runs on one split, finished or not (``full-<split>/``): the
+    section and whether there was anything to show."""
+    path = results_dir / f"full-{split}" / "results.json"
     if not path.is_file():
         return "", False
     results = read_json(path, "comparison results")
@@ -247,21 +261,34 @@ def _full_section(results_dir: Path) -> tuple[str, bool]:
     if not records:
         return "", False
     planned = len(meta["models"]) * len(meta["seeds"])
-    seeds = {}
+    seeds: dict[str, list[int]] = {}
     for r in records:
         seeds.setdefault(r["model"], []).append(r["seed"])
-    done = ", ".join(f"`{m}` seeds {sorted(v)}" for m, v in seeds.items())
     by_key = {(r["model"], r["seed"]): r["test_mae_std_mean"] for r in records}
+    if len(records) >= planned:
+        caveat = _seed_caveat(seeds, len(meta["seeds"]))
+        status = (f"All {planned} planned runs ({len(meta['models'])} models x seeds "
+                  f"{meta['seeds']}) finished. {caveat}")  # fmt: skip
+    else:
+        done = ", ".join(f"`{m}` seeds {sorted(v)}" for m, v in seeds.items())
+        status = (f"**{len(records)} of the {planned} planned runs finished** before the "
+                  "session that ran them ended (the same `compare` command resumes the rest): "
+                  f"{done}. {_seed_caveat(seeds, len(meta['seeds']))}")  # fmt: skip
     lines = [
-        "## Full preset, random split", "",
+        f"## Full preset, {split} split", "",
         f"All 130,831 molecules ({records[0]['train_molecules']:,} training, "
         f"{records[0]['test_molecules']:,} test), {records[0]['epochs']} epochs, the quick "
-        f"preset's models and recipe. **{len(records)} of the {planned} planned runs finished"
-        "** before the session that ran them ended (the same `compare` command resumes the "
-        f"rest): {done}. {_seed_caveat(seeds)}", "",
+        f"preset's models and recipe. {status}", "",
         "**Test MAE** per target, as above:", "",
         accuracy_table(records), "",
-        _linear_row(results_dir, "random", results, folder="full-random"),
+        "**Test RMSE** per target:", "",
+        accuracy_table(records, "test_rmse"), "",
+        _linear_row(results_dir, split, results, folder=f"full-{split}"),
+    ]  # fmt: skip
+    if min(len(v) for v in seeds.values()) >= 2:
+        lines += ["Against the MLP counterpart, beyond the seed spread (means further apart "
+                  "than the two sds added):", "", *_verdict_sentences(records), ""]  # fmt: skip
+    lines += [
         "KAN model against its MLP counterpart, test MAE / std per seed (negative: the KAN "
         "model is better):", "",
         "| KAN vs MLP | seed | KAN | MLP | KAN - MLP |",
@@ -271,9 +298,9 @@ def _full_section(results_dir: Path) -> tuple[str, bool]:
         for seed in sorted(set(seeds.get(kan, [])) & set(seeds.get(mlp, []))):
             a, b = by_key[kan, seed], by_key[mlp, seed]
             lines.append(f"| {kan} vs {mlp} | {seed} | {a:.4f} | {b:.4f} | {a - b:+.4f} |")
-    lines += ["", "Epoch wall times (shared 2-core VM, `--jobs 2`, load varying): "
-              + ", ".join(f"`{r['model']}` {r['epoch_seconds']:.0f} s" for r in records)
-              + ".", ""]  # fmt: skip
+    lines += ["", "**Cost** (epoch wall times on the shared 2-core VM, `--jobs 2`, load "
+              "varying: other jobs shared the machine, so these are upper bounds; the speed "
+              "ratios are in the benchmark section):", "", cost_table(records), ""]  # fmt: skip
     return "\n".join(lines), True
 
 
@@ -364,11 +391,13 @@ def _full_estimate(results_dir: Path, loaded: dict[str, Any]) -> str:
     scale = 110_000 / records[0]["train_molecules"]
     per_epoch = (cpu - meta["dataset_seconds"]) / sum(r["epochs"] for r in records)
     hours = per_epoch * scale * epochs * len(records) / 2 / 3600
-    return (f"{len(records)} runs x {epochs} epochs of {scale:.0f}x the quick preset's "
-            f"molecules at the quick runs' {per_epoch:.1f} CPU seconds per epoch (training "
-            f"and validation) give about {hours:.1f} hours per split on 2 idle cores with "
-            "--jobs 2, plus a few minutes to build the dataset; on a shared machine it takes "
-            "longer in proportion to its load")
+    return (
+        f"{len(records)} runs x {epochs} epochs of {scale:.0f}x the quick preset's "
+        f"molecules at the quick runs' {per_epoch:.1f} CPU seconds per epoch (training "
+        f"and validation) give about {hours:.1f} hours per split on 2 idle cores with "
+        "--jobs 2, plus a few minutes to build the dataset; on a shared machine it takes "
+        "longer in proportion to its load"
+    )
 
 
 def write_page(results_dir: Path, out: Path, bench: Path | None = None) -> Path:
@@ -412,14 +441,17 @@ def write_page(results_dir: Path, out: Path, bench: Path | None = None) -> Path:
             f"trains on {records[0]['train_molecules']:,} small molecules for "
             f"{records[0]['epochs']} epochs (about {wall:.0f} s each) with 12 targets at once "
             "and 30,000 parameters. The quick numbers are therefore far larger and say nothing"
-            " about the published ranking; only the full preset (not run, below) would be "
-            "comparable in data size.", "",
+            " about the published ranking; only the full preset (below) is comparable in data "
+            "size.", "",
             _published_table(records),
             KAGNNS_PROTOCOL,
         ]  # fmt: skip
         sections.append(_edge_section(loaded["random"], f"{static}/quick-random"))
-    full, full_ran = _full_section(results_dir)
-    sections.append(full)
+    full_ran = False
+    for split in SPLITS:
+        full, ran = _full_section(results_dir, split)
+        sections.append(full)
+        full_ran = full_ran or ran
     sections.append(_benchmark_section(bench))
     text = COMMANDS.replace("{FULL_ESTIMATE}", _full_estimate(results_dir, loaded))
     if full_ran:
