@@ -153,7 +153,10 @@ def body(args: argparse.Namespace, log: Callable[[str], None]) -> dict[str, Any]
                             case = measure_case(args, rows, width, order, grid, compiled, log)
                             case["threads"] = threads
                             cases.append(case)
-    extra = grid_operations(log) if args.grid_ops else {}
+    extra = {}
+    if args.grid_ops:  # on the first thread count: BLAS and LAPACK threads, timed once
+        H.set_threads(args.threads[0])
+        extra = {**grid_operations(log), "grid_ops_threads": args.threads[0]}
     return {
         "cases": cases,
         **extra,
@@ -197,9 +200,11 @@ def render(payload: dict[str, Any]) -> str:
         ["threads", "rows", "width", "k", "grid", "mode", "G", "ratio", "goal", ""],
         goal_rows(payload))]  # fmt: skip
     if "extend_grid_50_to_100_s" in payload:
+        threads = payload.get("grid_ops_threads", "?")
         lines += ["", f"`extend_grid` 50 → 100 at 240 × 240: "
-                  f"{payload['extend_grid_50_to_100_s']:.2f} s; `update_grid` at G = 100: "
-                  f"{payload['update_grid_100_s']:.2f} s."]  # fmt: skip
+                  f"{payload['extend_grid_50_to_100_s']:.2f} s; `update_grid` at G = 100 "
+                  f"(1024 samples): {payload['update_grid_100_s']:.2f} s ({threads} "
+                  "thread(s))."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -494,3 +494,24 @@ def test_shared_cli_fills_each_mode_and_thread_defaults() -> None:
     assert (args.reps, args.threads, args.use_compile) == (4, [2], True)
     assert not parse("--no-compile").use_compile
     assert "_stem" not in harness.config_of(args)
+
+
+def test_kan_grids_benchmark_smoke(tmp_path):
+    from benchmarks import kan_grids
+
+    payload = kan_grids.main(
+        ["--grids", "5", "20", "--orders", "3", "--rows", "64", "--widths", "16",
+         "--grid-kinds", "uniform", "update_grid", "--threads", "1", "--reps", "2",
+         "--warmup", "1", "--min-sample-ms", "0.5", "--no-compile", "--out-dir",
+         str(tmp_path)]
+    )  # fmt: skip
+    assert len(payload["cases"]) == 2
+    for case in payload["cases"]:
+        methods = {m["method"]: m for m in case["methods"]}
+        assert set(methods) == {"layer 5", "layer 20", "dense 20"}
+        assert methods["layer 5"]["ratio"] == 1.0
+        assert methods["layer 20"]["local"] and not methods["dense 20"]["local"]
+        assert not methods["layer 5"]["local"]
+        assert all(m["peak_mb"] > 0 and m["median_ms"] > 0 for m in methods.values())
+    text = (tmp_path / "kan_grids.md").read_text()
+    assert "## Goals" in text and "| 20 |" in text

@@ -1856,8 +1856,10 @@ T* local_block_buffer(int64_t elements, int slot) {
   return buffers[slot].data();
 }
 
-// The SiLU branch's input x * sigmoid(x), the dense route's formula.
-torch::Tensor silu_plane(const torch::Tensor& x) { return x * torch::sigmoid(x); }
+// The SiLU branch's input x * sigmoid(x), the dense route's formula (one temporary: the
+// (rows, in) tensors of these dense parts are what the local route's memory grows with
+// rows by, 16 MB each at 16384 x 240).
+torch::Tensor silu_plane(const torch::Tensor& x) { return torch::sigmoid(x).mul_(x); }
 
 // Rows per chunk of the parallel row loops: enough work that a fork and join (and each
 // thread's packing of every block) pays.
@@ -1926,7 +1928,9 @@ local_backward(const torch::Tensor& grad_out, const torch::Tensor& x, const torc
   const bool need_local_w = o.need_spline || need_scaler;
   const bool has_base = base.defined();
   torch::Tensor grad_x = empty, grad_base = empty, grad_spline = empty, grad_scaler = empty;
-  if (has_base && o.need_base) grad_base = torch::mm(grad_out.t(), silu_plane(x));
+  const torch::Tensor sigmoid =
+      has_base && (o.need_base || o.need_x) ? torch::sigmoid(x) : torch::Tensor();
+  if (has_base && o.need_base) grad_base = torch::mm(grad_out.t(), sigmoid * x);
   if (o.need_x) grad_x = torch::empty_like(x);
   if (o.need_spline) grad_spline = torch::empty_like(spline);
   if (need_scaler) grad_scaler = torch::empty_like(scaler);
@@ -1967,9 +1971,10 @@ local_backward(const torch::Tensor& grad_out, const torch::Tensor& x, const torc
     }
   });
   if (o.need_x && has_base) {
-    // The SiLU branch's part of the input gradient: (dL/dy w_b) silu'(x).
-    const torch::Tensor s = torch::sigmoid(x);
-    grad_x.add_(torch::mm(grad_out, base) * (s * (1 + x * (1 - s))));
+    // The SiLU branch's part of the input gradient: (dL/dy w_b) silu'(x), silu'(x) =
+    // s (1 + x (1 - s)) built in place (each temporary is a (rows, in) tensor).
+    const torch::Tensor slope = torch::rsub(sigmoid, 1).mul_(x).add_(1).mul_(sigmoid);
+    grad_x.addcmul_(torch::mm(grad_out, base), slope);
   }
   return {grad_x, grad_base, grad_spline, grad_scaler, grad_bias};
 }
