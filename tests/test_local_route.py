@@ -273,3 +273,52 @@ def test_flop_counter_counts_the_local_products():
         layer(torch.rand(rows, in_features))
     width = order + 1 + 1  # k + 1 coefficient rows and the SiLU plane per input
     assert counter.get_total_flops() == 2 * rows * out_features * width * in_features
+
+
+def test_compiled_local_layer_is_one_graph_and_matches_eager():
+    from torch._dynamo.testing import CompileCounterWithBackend
+
+    torch._dynamo.reset()
+    layer = _layer(6, 9, 30, 3, nonuniform=False, clamp=False, base=True,
+                   dtype=torch.float32, seed=6)  # fmt: skip
+    assert layer.kernel_spec.local
+    x = torch.rand(40, 6) * 1.8 - 0.9
+    x_eager, x_compiled = x.clone().requires_grad_(), x.clone().requires_grad_()
+    eager = layer(x_eager)
+    eager.square().sum().backward()
+    grads = [p.grad.clone() for p in layer.parameters()]
+    layer.zero_grad()
+    counter = CompileCounterWithBackend("aot_eager")
+    compiled = torch.compile(layer, backend=counter, fullgraph=True)(x_compiled)
+    compiled.square().sum().backward()
+    assert counter.frame_count == 1
+    torch.testing.assert_close(compiled, eager)
+    torch.testing.assert_close(x_compiled.grad, x_eager.grad)
+    for got, want in zip((p.grad for p in layer.parameters()), grads, strict=True):
+        torch.testing.assert_close(got, want)
+
+
+def test_torch_func_and_autocast_on_a_local_layer():
+    # torch.func and autocast take the torch reference (as on the dense route): the same
+    # values and gradients as the fused local route gives under plain autograd.
+    layer = _layer(4, 3, 25, 3, nonuniform=True, clamp=False, base=True,
+                   dtype=torch.float64, seed=7)  # fmt: skip
+    assert layer.kernel_spec.local
+    x = torch.rand(6, 4, dtype=torch.float64) * 1.6 - 0.8
+    params = {name: p.detach() for name, p in layer.named_parameters()}
+
+    def loss(p):
+        return torch.func.functional_call(layer, p, (x,)).pow(2).sum()
+
+    grads = torch.func.grad(loss)(params)
+    layer.zero_grad()
+    layer(x).pow(2).sum().backward()
+    for name, p in layer.named_parameters():
+        torch.testing.assert_close(grads[name], p.grad)
+    torch.testing.assert_close(torch.func.vmap(layer)(x), layer(x))
+    single = layer.float()
+    xf = x.float()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = single(xf)
+    assert y.dtype == torch.bfloat16
+    assert (y.float() - single(xf)).abs().max() <= 2e-2 * single(xf).abs().max()
