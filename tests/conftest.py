@@ -86,6 +86,19 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     gc.freeze()
 
 
+@pytest.fixture(params=[2, 1, 0], ids=["avx512", "avx2", "baseline"])
+def isa(request):
+    """Run on each compiled vector variant this CPU can execute (the kernels' tests:
+    ``set_isa`` lowers the variant in use; a CPU without it skips)."""
+    level = torch.ops.graphkan.set_isa(request.param)
+    try:
+        if level != request.param:
+            pytest.skip(f"this CPU cannot run vector variant {request.param}")
+        yield level
+    finally:
+        torch.ops.graphkan.set_isa(-1)
+
+
 @pytest.fixture(autouse=True)
 def _torch_threads_restored():
     """Each test starts on the thread count the worker started with (1 under

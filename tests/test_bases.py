@@ -280,18 +280,6 @@ def test_block_and_input_gradient_match_the_torch_path(case, clamp, base, dtype)
     torch.testing.assert_close(only, want_grad, atol=eps * scale, rtol=0)
 
 
-@pytest.fixture(params=[2, 1, 0], ids=["avx512", "avx2", "baseline"])
-def isa(request):
-    """Run on each compiled vector variant this CPU can execute."""
-    level = torch.ops.graphkan.set_isa(request.param)
-    try:
-        if level != request.param:
-            pytest.skip(f"this CPU cannot run vector variant {request.param}")
-        yield level
-    finally:
-        torch.ops.graphkan.set_isa(-1)
-
-
 @needs_kernels
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("basis", OTHER)

@@ -320,18 +320,6 @@ def test_threads_do_not_share_scratch_buffers():
         torch.testing.assert_close(got, want, rtol=0, atol=0)
 
 
-@pytest.fixture(params=[2, 1, 0], ids=["avx512", "avx2", "baseline"])
-def isa(request):
-    """Run on each compiled vector variant this CPU can execute."""
-    level = torch.ops.graphkan.set_isa(request.param)
-    try:
-        if level != request.param:
-            pytest.skip(f"this CPU cannot run vector variant {request.param}")
-        yield level
-    finally:
-        torch.ops.graphkan.set_isa(-1)
-
-
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("in_features", [8, 21, 40])
 @pytest.mark.parametrize("order", [1, 2, 3, 4])

@@ -212,17 +212,6 @@ def test_the_rule_takes_the_local_route_from_its_threshold_on(monkeypatch):
     assert not small.kernel_spec.local
 
 
-@pytest.fixture(params=[2, 1, 0], ids=["avx512", "avx2", "baseline"])
-def isa(request):
-    level = torch.ops.graphkan.set_isa(request.param)
-    try:
-        if level != request.param:
-            pytest.skip(f"this CPU cannot run vector variant {request.param}")
-        yield level
-    finally:
-        torch.ops.graphkan.set_isa(-1)
-
-
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_every_vector_variant_of_the_local_route(isa, dtype):
     layer = _layer(12, 75, 26, 3, nonuniform=True, clamp=False, base=True, dtype=dtype, seed=1)
