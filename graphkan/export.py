@@ -39,16 +39,8 @@ def _kan_linear_forward(
     options: list[int],
 ) -> Tensor:
     """``graphkan::kan_linear_forward`` as torch operations: the same options, the torch path."""
-    o = _kernels.KernelOptions(*options)
     # The operator fuses SiLU's base branch exactly when it is given its weight.
-    spec = _kernels.KernelSpec(
-        order=o.order,
-        uniform=bool(o.uniform),
-        clamp=bool(o.clamp),
-        silu=base_weight is not None,
-        basis=o.basis,
-        num_bases=o.num_bases,
-    )
+    spec = _kernels.KernelSpec.from_options(options, silu=base_weight is not None)
     return reference_kan_linear(x, grid, base_weight, spline_weight, spline_scaler, bias, spec)
 
 

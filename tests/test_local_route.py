@@ -311,3 +311,16 @@ def test_torch_func_and_autocast_on_a_local_layer():
         y = single(xf)
     assert y.dtype == torch.bfloat16
     assert (y.float() - single(xf)).abs().max() <= 2e-2 * single(xf).abs().max()
+
+
+@pytest.mark.parametrize("silu", [True, False])
+def test_a_spec_is_read_back_from_its_packed_options(silu):
+    # The torch implementations of the operators (export's decomposition, the reference
+    # backward) rebuild the spec from the options: every field must survive the round trip.
+    for spec in (
+        _kernels.KernelSpec(3, True, False, silu, 0, 0, True),
+        _kernels.KernelSpec(1, False, True, silu, 0, 0, False),
+        _kernels.KernelSpec(0, False, False, silu, 3, 8, False),
+    ):
+        options = spec.packed((True, False, True, False, True), write_block=True)
+        assert _kernels.KernelSpec.from_options(options, silu=silu) == spec

@@ -115,6 +115,23 @@ class KernelSpec(NamedTuple):
     num_bases: int = 0  # functions per input (G + k B-splines, G rbf, G + 1, 2G)
     local: bool = False  # B-splines by the local route (see local_route)
 
+    @classmethod
+    def from_options(cls, options: tuple[int, ...] | list[int], silu: bool) -> KernelSpec:
+        """The spec an operator's ``int[] options`` were packed from (the inverse of
+        :meth:`packed` for the spec's own fields), for the torch implementations of the
+        operators (``export``'s decomposition, the reference backward). ``silu``: whether
+        the operator was given the SiLU branch's weight, which fuses it."""
+        o = KernelOptions(*options)
+        return cls(
+            order=o.order,
+            uniform=bool(o.uniform),
+            clamp=bool(o.clamp),
+            silu=silu,
+            basis=o.basis,
+            num_bases=o.num_bases,
+            local=bool(o.local),
+        )
+
     def packed(
         self,
         needs: tuple[bool, bool, bool, bool, bool] = (False,) * 5,

@@ -193,14 +193,7 @@ def _reference_backward_operator(
     read back from the operators' options (an empty tensor for each gradient not asked
     for, as ``kan_linear_backward`` returns)."""
     o = KernelOptions(*options)
-    spec = KernelSpec(
-        order=o.order,
-        uniform=bool(o.uniform),
-        clamp=bool(o.clamp),
-        silu=base_weight is not None,
-        basis=o.basis,
-        num_bases=o.num_bases,
-    )
+    spec = KernelSpec.from_options(options, silu=base_weight is not None)
     grads = reference_backward(
         grad_out, x, grid, base_weight, spline_weight, spline_scaler, spec, bool(o.need_x),
         bool(o.need_base or o.need_spline or o.need_scaler),
