@@ -65,7 +65,12 @@ class KANLinear(torch.nn.Module):
     kernels, built on first use, or torch operations, see :mod:`graphkan._kernels`) and
     is rebuilt in the backward pass, so only :math:`x` is kept for it. On the CPU the
     block is built in tiles of rows through a per-thread scratch buffer that the next
-    call reuses (see :func:`graphkan.nn.release_workspace`).
+    call reuses (see :func:`graphkan.nn.release_workspace`). Fine B-spline grids
+    (:math:`G + k \ge` ``graphkan._kernels.LOCAL_MIN_FUNCTIONS``, 18) take the kernels'
+    local route instead: only the :math:`k + 1` splines that are non-zero at each input
+    are multiplied, so the cost grows far slower than :math:`G` (about 3x the
+    :math:`G = 5` step at :math:`G = 100` on one thread, where the block costs 15x; see
+    :func:`graphkan._kernels.local_route` and ``docs/benchmarks.md``).
 
     Parameters (the layout of efficient-kan and its descendants): ``base_weight``
     :math:`(out, in)`, ``spline_weight`` :math:`c` :math:`(out, in, G + k)`,
