@@ -180,23 +180,35 @@ def _beaten_by_linear(records: list[dict], base: dict[str, Any]) -> str:
     )
 
 
-def _published_table(records: list[dict]) -> str:
+def _finished_full(results_dir: Path, split: str) -> list[dict] | None:
+    """The full preset's records on ``split`` when every planned run finished, else None."""
+    path = results_dir / f"full-{split}" / "results.json"
+    if not path.is_file():
+        return None
+    results = read_json(path, "comparison results")
+    planned = len(results["meta"]["models"]) * len(results["meta"]["seeds"])
+    return results["records"] if len(results["records"]) >= planned else None
+
+
+def _published_table(records: list[dict], full: list[dict] | None = None) -> str:
+    """Buterez et al.'s RMSE beside this page's quick (and, when given, full) random split."""
     targets = ("mu", "alpha", "gap")
     lines = ["| model | source | μ RMSE (D) | α RMSE (a₀³) | Δε RMSE (eV) |",
              "|---|---|---|---|---|"]  # fmt: skip
     for name, values in PUBLISHED.items():
         lines.append(f"| {name} | Buterez et al. 2025, Table 1 (full QM9) | "
                      + " | ".join(f"{values[t]:.2f}" for t in targets) + " |")  # fmt: skip
-    groups: dict[str, list[dict]] = {}
-    for r in records:
-        groups.setdefault(r["model"], []).append(r)
-    for model, rs in groups.items():
-        cells = []
-        for t in targets:
-            m, s = mean_sd([r["test_rmse"][t] for r in rs])
-            cells.append(f"{m:.2f} ± {s:.2f}")
-        lines.append(f"| {model} | this page, quick preset, random split | "
-                     + " | ".join(cells) + " |")  # fmt: skip
+    for label, rows in (("quick", records), ("full", full or [])):
+        groups: dict[str, list[dict]] = {}
+        for r in rows:
+            groups.setdefault(r["model"], []).append(r)
+        for model, rs in groups.items():
+            cells = []
+            for t in targets:
+                m, sd = mean_sd([r["test_rmse"][t] for r in rs])
+                cells.append(f"{m:.2f} ± {sd:.2f}")
+            lines.append(f"| {model} | this page, {label} preset, random split | "
+                         + " | ".join(cells) + " |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -442,8 +454,10 @@ def write_page(results_dir: Path, out: Path, bench: Path | None = None) -> Path:
             f"{records[0]['epochs']} epochs (about {wall:.0f} s each) with 12 targets at once "
             "and 30,000 parameters. The quick numbers are therefore far larger and say nothing"
             " about the published ranking; only the full preset (below) is comparable in data "
-            "size.", "",
-            _published_table(records),
+            "size: its rows are in the table too when its random split is finished (still 20 "
+            "epochs, all 12 targets at once, 30,000 parameters, our random split and OGB "
+            "features).", "",
+            _published_table(records, _finished_full(results_dir, "random")),
             KAGNNS_PROTOCOL,
         ]  # fmt: skip
         sections.append(_edge_section(loaded["random"], f"{static}/quick-random"))

@@ -8,7 +8,7 @@ import pytest
 
 from examples.molecules.report import _full_section
 
-TARGETS = ("mu", "gap")
+TARGETS = ("mu", "alpha", "gap")
 
 
 def _record(model: str, seed: int, error: float) -> dict:
@@ -53,3 +53,20 @@ def test_an_unfinished_split_names_the_finished_runs(tmp_path):
 @pytest.mark.parametrize("split", ["random", "scaffold"])
 def test_no_results_no_section(tmp_path, split):
     assert _full_section(tmp_path, split) == ("", False)
+
+
+def test_the_published_table_takes_the_full_split_only_when_finished(tmp_path):
+    from examples.molecules.report import _finished_full, _published_table
+
+    records = [_record(m, s, 0.1) for m in ("gin", "gin_kan") for s in (0, 1, 2)]
+    _write(tmp_path / "full-random", records[:5])
+    assert _finished_full(tmp_path, "random") is None
+    meta = {"models": ["gin", "gin_kan"], "seeds": [0, 1, 2], "config": {}}
+    (tmp_path / "full-random" / "results.json").write_text(
+        json.dumps({"meta": meta, "records": records})
+    )
+    full = _finished_full(tmp_path, "random")
+    assert full is not None and len(full) == 6
+    table = _published_table(records[:3], full)
+    assert "this page, quick preset" in table and "| gin | this page, full preset" in table
+    assert "| 0.20 ± 0.00 | 0.20 ± 0.00 |" in table.splitlines()[-1]  # RMSE = 2 x 0.1
