@@ -87,6 +87,20 @@ def _all_finite(t: Tensor) -> bool:
     return math.isfinite(total.item())
 
 
+def _product_finite(product: Tensor) -> bool:
+    """Whether a dense product ``product = M @ y`` met no NaN or inf in ``y``: its first
+    row tells, a pass over ``1/N`` of it instead of over all of ``y``.
+
+    Every row of a dense product sums over every row of ``y``, ``M``'s zeros included, and
+    ``0 * nan`` and ``0 * inf`` are NaN: one non-finite ``y[..., i, f]`` makes
+    ``product[..., 0, f]`` non-finite. (A BLAS that skipped the zeros of ``M`` would keep
+    the NaN to ``M``'s non-zero pattern, which is the edge list's result: nothing to redo.)
+    A finite ``y`` whose product overflows in row 0 reads as non-finite: the caller then
+    takes the edge list, which gives the same values.
+    """
+    return product.size(-2) == 0 or _all_finite(product.select(-2, 0))
+
+
 def _edge_list_propagation(graph: _Graph, x: Tensor, s: float) -> Tensor:
     """``A((1 - s) x + s A x)`` from the edge list: each sum holds a node's neighbours only."""
     if x.dim() == 3:  # [B, N, F] -> [N, B*F]
@@ -113,8 +127,8 @@ class _DenseProduct(torch.autograd.Function):
     ``0 * inf``. While the gradient is finite the backward is the plain one; otherwise
     the gradient of ``x`` is taken through the edge list (the sparse method's sums) and
     that of ``P`` is kept to ``P``'s own non-zero pattern, so nothing crosses between
-    components. The forward's ``x`` is finite (the caller routes a non-finite one to the
-    edge list).
+    components. A product whose backward runs had a finite ``x`` (the caller redoes one
+    that met a non-finite ``x`` on the edge list and drops it).
     """
 
     @staticmethod
@@ -128,25 +142,25 @@ class _DenseProduct(torch.autograd.Function):
         dense, x = ctx.saved_tensors
         need_dense, need_x = ctx.needs_input_grad[:2]
         grad_dense = grad_x = None
-        if _all_finite(grad):
-            if need_x:
-                grad_x = torch.matmul(dense.mT, grad)
-            if need_dense:
-                grad_dense = torch.matmul(grad, x.mT)
-                if grad_dense.dim() == 3:
-                    grad_dense = grad_dense.sum(0)
-            return grad_dense, grad_x, None, None
-        graph = _Graph(ctx.graph.row, ctx.graph.col, ctx.graph.weight.detach(), dense.size(-1))
+        # Each product is checked after it is made (a NaN or inf in ``grad`` reaches the
+        # first row of P^T grad, and every entry of its row of grad x^T), and redone on the
+        # edge list or masked to P's pattern only when it met one: the rare case pays.
+        graph = ctx.graph
+        graph = _Graph(graph.row, graph.col, graph.weight.detach(), graph.num_nodes)
         if need_x:
-            with torch.enable_grad():
-                leaf = x.detach().requires_grad_()
-                out = _edge_list_propagation(graph, leaf, ctx.s)
-                (grad_x,) = torch.autograd.grad(out, leaf, grad)
+            grad_x = torch.matmul(dense.mT, grad)
+            if not _product_finite(grad_x):
+                with torch.enable_grad():
+                    leaf = x.detach().requires_grad_()
+                    out = _edge_list_propagation(graph, leaf, ctx.s)
+                    (grad_x,) = torch.autograd.grad(out, leaf, grad)
         if need_dense:
             grad_dense = torch.matmul(grad, x.mT)
             if grad_dense.dim() == 3:
                 grad_dense = grad_dense.sum(0)
-            grad_dense = torch.where(_pattern(graph), grad_dense, 0.0)
+            # N x N: a full check costs 1/F of the product (x is finite, see forward).
+            if not _all_finite(grad_dense):
+                grad_dense = torch.where(_pattern(graph), grad_dense, 0.0)
         return grad_dense, grad_x, None, None
 
 
@@ -588,10 +602,11 @@ class SpectralModulation(MessagePassing):
 
         The product multiplies every zero of ``P`` as well, and ``0 * inf`` is NaN: one NaN
         in one graph of a batch (or one component of a graph) would reach every row. A
-        non-finite ``x`` (one sum tells) takes the edge list instead, whose sums hold only
-        the neighbours, as on the sparse methods; the backward does the same for a
-        non-finite gradient (:class:`_DenseProduct`). Not in compiled code, under
-        :mod:`torch.func` or on ``meta``, where no value can be read: a plain product.
+        product that met a non-finite ``x`` (its first row tells) is redone on the edge
+        list, whose sums hold only the neighbours, as on the sparse methods; the backward
+        does the same for a non-finite gradient (:class:`_DenseProduct`). Not in compiled
+        code, under :mod:`torch.func` or on ``meta``, where no value can be read: a plain
+        product.
         """
         if (
             torch.compiler.is_compiling()
@@ -599,11 +614,14 @@ class SpectralModulation(MessagePassing):
             or torch._C._functorch.is_functorch_wrapped_tensor(x)
         ):
             return torch.matmul(dense, x)
-        if not _all_finite(x):
-            return _edge_list_propagation(graph, x, self.s)
         if torch.is_grad_enabled() and (x.requires_grad or dense.requires_grad):
-            return _DenseProduct.apply(dense, x, graph, self.s)
-        return torch.matmul(dense, x)
+            product = _DenseProduct.apply(dense, x, graph, self.s)
+        else:
+            product = torch.matmul(dense, x)
+        # The check reads the product's first row, not all of x (see _product_finite).
+        if _product_finite(product):
+            return product
+        return _edge_list_propagation(graph, x, self.s)
 
     def _sparse_apply(self, adj: tuple[Tensor, Tensor] | _Graph, x: Tensor) -> Tensor:
         if x.dim() == 3:  # [B, N, F] -> [N, B*F]: one sparse product for the whole batch
