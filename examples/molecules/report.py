@@ -262,6 +262,15 @@ def _seed_caveat(seeds: dict[str, list[int]], planned_seeds: int) -> str:
             "order holds on every finished seed.")  # fmt: skip
 
 
+def _part_runs(part: dict[str, Any]) -> str:
+    """The runs one invocation of a merged comparison contributed."""
+    by_model: dict[str, list[int]] = {}
+    for model, seed in part["runs"]:
+        by_model.setdefault(model, []).append(seed)
+    listed = ", ".join(f"{m} {sorted(s)}" for m, s in by_model.items())
+    return f"{len(part['runs'])} runs ({listed})"
+
+
 def _full_section(results_dir: Path, split: str) -> tuple[str, bool]:
     """The full preset's runs on one split, finished or not (``full-<split>/``): the
     section and whether there was anything to show."""
@@ -286,6 +295,16 @@ def _full_section(results_dir: Path, split: str) -> tuple[str, bool]:
         status = (f"**{len(records)} of the {planned} planned runs finished** before the "
                   "session that ran them ended (the same `compare` command resumes the rest): "
                   f"{done}. {_seed_caveat(seeds, len(meta['seeds']))}")  # fmt: skip
+    parts = meta.get("parts", [])
+    if len(parts) > 1:  # merged by docs/_static/results/molecules/merge_runs.py
+        runs = "; ".join(
+            f"{_part_runs(p)} started {p['started']} (load average "
+            f"{p['machine']['loadavg'][0]:.1f} at its end)"
+            for p in parts
+        )
+        status += (f" The runs come from {len(parts)} invocations of `compare` with the same "
+                   "options (the run folders of one did not outlive its session, so the next "
+                   f"ran only the missing runs): {runs}.")  # fmt: skip
     lines = [
         f"## Full preset, {split} split", "",
         f"All 130,831 molecules ({records[0]['train_molecules']:,} training, "
@@ -310,9 +329,14 @@ def _full_section(results_dir: Path, split: str) -> tuple[str, bool]:
         for seed in sorted(set(seeds.get(kan, [])) & set(seeds.get(mlp, []))):
             a, b = by_key[kan, seed], by_key[mlp, seed]
             lines.append(f"| {kan} vs {mlp} | {seed} | {a:.4f} | {b:.4f} | {a - b:+.4f} |")
+    cpus = [p["machine"].get("cpu", "an unrecorded CPU") for p in parts]
+    machines = (f" The invocations ran on different VMs ({', '.join(cpus)}), so times compare "
+                "only within one; every peak memory was measured on the last (one step per "
+                "model, the same batch)." if len(set(cpus)) > 1 else "")  # fmt: skip
     lines += ["", "**Cost** (epoch wall times on the shared 2-core VM, `--jobs 2`, load "
               "varying: other jobs shared the machine, so these are upper bounds; the speed "
-              "ratios are in the benchmark section):", "", cost_table(records), ""]  # fmt: skip
+              f"ratios are in the benchmark section).{machines}", "",
+              cost_table(records), ""]  # fmt: skip
     return "\n".join(lines), True
 
 

@@ -70,3 +70,58 @@ def test_the_published_table_takes_the_full_split_only_when_finished(tmp_path):
     table = _published_table(records[:3], full)
     assert "this page, quick preset" in table and "| gin | this page, full preset" in table
     assert "| 0.20 ± 0.00 | 0.20 ± 0.00 |" in table.splitlines()[-1]  # RMSE = 2 x 0.1
+
+
+def _merge_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[2] / "docs/_static/results/molecules/merge_runs.py"
+    spec = importlib.util.spec_from_file_location("merge_runs", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _part(records, models, seeds, started, peak=True, lr=0.003):
+    if not peak:
+        records = [{k: v for k, v in r.items() if k != "peak_memory_mb"} for r in records]
+    meta = {"models": models, "seeds": seeds, "preset": "full", "started": started,
+            "config": {"model": models[0], "seed": 0, "lr": lr, "epochs": 20, "out_dir": "a"},
+            "wall_seconds": 100.0, "machine": {"loadavg": [1.5, 1.0, 1.0]},
+            "edge_scores": {"gin_kan": [0.1, 0.2]}}  # fmt: skip
+    return {"meta": meta, "records": records}
+
+
+def test_two_parts_of_a_comparison_merge_into_one_finished_split(tmp_path):
+    merge = _merge_module().merge
+    first = _part([_record(m, s, 0.1 + 0.01 * s) for m in ("gin", "gin_kan") for s in (0, 1)]
+                  + [_record("gin", 2, 0.12)], ["gin", "gin_kan"], [0, 1, 2], "Wed")  # fmt: skip
+    # no peak memory in the second part: taken from the first (the same architecture)
+    second = _part([_record("gin_kan", 2, 0.13)], ["gin_kan"], [2], "Thu", peak=False)
+    merged = merge([first, second])
+    assert [(r["model"], r["seed"]) for r in merged["records"]] == [
+        ("gin", 0), ("gin_kan", 0), ("gin", 1), ("gin_kan", 1), ("gin", 2), ("gin_kan", 2)]
+    assert all(r["peak_memory_mb"] == 50.0 for r in merged["records"])
+    assert merged["meta"]["seeds"] == [0, 1, 2] and merged["meta"]["wall_seconds"] == 200.0
+    assert merged["meta"]["parts"][1]["runs"] == [["gin_kan", 2]]
+    folder = tmp_path / "full-scaffold"
+    _write(folder, [])
+    merged["meta"]["config"] = {}
+    (folder / "results.json").write_text(json.dumps(merged))
+    text, _ = _full_section(tmp_path, "scaffold")
+    assert "All 6 planned runs" in text
+    assert "from 2 invocations" in text and "1 runs (gin_kan [2]) started Thu" in text
+    assert "5 runs (gin [0, 1, 2], gin_kan [0, 1]) started Wed" in text
+
+
+def test_parts_of_different_comparisons_or_twice_the_same_run_are_refused():
+    merge = _merge_module().merge
+    one = _part([_record("gin", 0, 0.1)], ["gin"], [0], "Wed")
+    with pytest.raises(SystemExit, match="not the same comparison: config fields \\['lr'\\]"):
+        merge([one, _part([_record("gin", 1, 0.1)], ["gin"], [1], "Thu", lr=0.001)])
+    with pytest.raises(SystemExit, match="is in two parts"):
+        merge([one, _part([_record("gin", 0, 0.1)], ["gin"], [0], "Thu")])
+    other_width = _part([{**_record("gin", 1, 0.1), "hidden": 17}], ["gin"], [1], "Thu")
+    with pytest.raises(SystemExit, match="params/hidden"):
+        merge([one, other_width])
