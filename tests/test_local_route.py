@@ -95,6 +95,7 @@ CASES = [
     (1, 3, 5, 3, False),
     (7, 17, 5, 3, False),
     (13, 64, 20, 3, False),
+    (6, 60, 12, 3, False),  # float32 AVX-512: 60 outputs = 3 vectors (one pass) + a tail of 12
     (9, 70, 30, 3, True),
     (16, 33, 12, 1, False),
     (5, 129, 9, 1, True),

@@ -1455,14 +1455,26 @@ inline __attribute__((always_inline)) void local_tile(const T* x, const T* grid,
 }
 
 // y[c] += sum_e sum_q values[e, q] wl[i0 + e, span[e] + q, c] for the V * L outputs at y
-// (V vectors of L lanes held in registers over every input of the list; V = 1 and the
+// (V vectors of L lanes held in registers over every input of the list; V = 1..3 and the
 // scalar tail cover the rest of a row).
+//
+// The sums run in S = K1 independent accumulators per vector (one per coefficient row q,
+// fewer where K1 * V would not fit in the 32 vector registers), added at the end: with
+// one accumulator per vector, each input's K1 products formed a chain of K1 dependent
+// FMAs (4 cycles each), a latency bound below the machine's FMA rate. With this and the
+// V = 3 remainder (which had been three single-accumulator passes over every input for
+// the last 48 of 240 outputs), the layer's forward at 1024 x 240 -> 240, order 3, one
+// thread, went from 8.1-9.4 to 7.3-8.9 ms at G = 20 and from 9.0-10.8 to 8.5 ms at
+// G = 100 (AMD EPYC, AVX-512, medians of 41 calls, 3 alternated runs per tree).
 template <typename T, int L, int K1, int V>
 inline __attribute__((always_inline)) void local_chunk(const int32_t* span, const T* values,
                                                       const T* wl, T* y, int64_t i0,
                                                       int64_t cols, int64_t P, int64_t outs) {
-  Vec<T, L> acc[V];
-  for (int v = 0; v < V; ++v) acc[v] = load<T, L>(y + v * L);
+  constexpr int S = K1 * V <= 24 ? K1 : (2 * V <= 24 ? 2 : 1);
+  Vec<T, L> acc[S][V];
+  for (int v = 0; v < V; ++v) acc[0][v] = load<T, L>(y + v * L);
+  for (int q = 1; q < S; ++q)
+    for (int v = 0; v < V; ++v) acc[q][v] = Vec<T, L>{};
   constexpr int64_t kLine = 64 / sizeof(T);  // values per cache line
   for (int64_t e = 0; e < cols; ++e) {
     // The rows of an input two ahead, from L2 into L1: without it, each input's first
@@ -1481,10 +1493,12 @@ inline __attribute__((always_inline)) void local_chunk(const int32_t* span, cons
     const T* b = values + e * K1;
     for (int q = 0; q < K1; ++q, w += outs) {
       const T bq = b[q];
-      for (int v = 0; v < V; ++v) acc[v] += bq * load<T, L>(w + v * L);
+      for (int v = 0; v < V; ++v) acc[q % S][v] += bq * load<T, L>(w + v * L);
     }
   }
-  for (int v = 0; v < V; ++v) store<T, L>(y + v * L, acc[v]);
+  for (int q = 1; q < S; ++q)
+    for (int v = 0; v < V; ++v) acc[0][v] += acc[q][v];
+  for (int v = 0; v < V; ++v) store<T, L>(y + v * L, acc[0][v]);
 }
 
 template <typename T, int K1>
@@ -1522,7 +1536,12 @@ inline __attribute__((always_inline)) void local_forward_body(
       int64_t o = 0;
       for (; o + V * L <= outs; o += V * L)
         local_chunk<T, L, K1, V>(s, v, wb + o, yr + o, 0, cols, g.P, outs);
-      for (; o + L <= outs; o += L) local_chunk<T, L, K1, 1>(s, v, wb + o, yr + o, 0, cols, g.P, outs);
+      // The remainder in one pass: 3, 2 or 1 vectors, then the scalar tail.
+      const int64_t left = (outs - o) / L;
+      if (left == 3) local_chunk<T, L, K1, 3>(s, v, wb + o, yr + o, 0, cols, g.P, outs);
+      if (left == 2) local_chunk<T, L, K1, 2>(s, v, wb + o, yr + o, 0, cols, g.P, outs);
+      if (left == 1) local_chunk<T, L, K1, 1>(s, v, wb + o, yr + o, 0, cols, g.P, outs);
+      o += left * L;
       if (o < outs) local_tail<T, K1>(s, v, wb + o, yr + o, 0, cols, g.P, outs, outs - o);
     }
   }
