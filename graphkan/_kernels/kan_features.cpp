@@ -144,18 +144,22 @@ inline Span<T> find_span(const T* t, int64_t m, T x, bool uniform) {
 }
 
 // Local de Boor: values[q] = B_{j-k+q,k}(x), derivs[q] = B'_{j-k+q,k}(x), q = 0..k.
+// The derivative B'_i = k (B_{i,k-1} / (t_{i+k} - t_i) - B_{i+1,k-1} / (t_{i+k+1} - t_{i+1}))
+// reuses the last level's quotients: its r-th quotient is B_{j-k+1+r,k-1} / (t_{j+r+1} -
+// t_{j+r+1-k}), the second term of derivs[r] and the first of derivs[r + 1]. Dividing
+// again cost k (k + 1) more divisions per input, half of the evaluation's on a
+// non-uniform cubic grid (the local route evaluates every row and input this way).
 template <typename T>
 inline void local_basis(const T* t, int64_t m, int64_t j, int k, T x, T* values, T* derivs) {
-  T left[kMaxOrder + 1], right[kMaxOrder + 1], lower[kMaxOrder + 1];
+  T left[kMaxOrder + 1], right[kMaxOrder + 1], quotient[kMaxOrder + 1];
   values[0] = T(1);
   for (int level = 1; level <= k; ++level) {
     left[level] = x - knot(t, m, j + 1 - level);
     right[level] = knot(t, m, j + level) - x;
-    if (level == k && derivs != nullptr)
-      for (int q = 0; q < k; ++q) lower[q] = values[q];
     T saved = T(0);
     for (int r = 0; r < level; ++r) {
-      T temp = values[r] / (right[r + 1] + left[level - r]);
+      const T temp = values[r] / (right[r + 1] + left[level - r]);
+      quotient[r] = temp;  // the last level's are kept
       values[r] = saved + right[r + 1] * temp;
       saved = left[level - r] * temp;
     }
@@ -163,13 +167,8 @@ inline void local_basis(const T* t, int64_t m, int64_t j, int k, T x, T* values,
   }
   if (derivs == nullptr) return;
   if (k == 0) { derivs[0] = T(0); return; }
-  for (int q = 0; q <= k; ++q) {
-    int64_t i = j - k + q;
-    T d = T(0);
-    if (q >= 1) d += lower[q - 1] / (knot(t, m, i + k) - knot(t, m, i));
-    if (q <= k - 1) d -= lower[q] / (knot(t, m, i + k + 1) - knot(t, m, i + 1));
-    derivs[q] = d * static_cast<T>(k);
-  }
+  for (int q = 0; q <= k; ++q)
+    derivs[q] = static_cast<T>(k) * ((q >= 1 ? quotient[q - 1] : T(0)) - (q <= k - 1 ? quotient[q] : T(0)));
 }
 
 // The same on equally spaced knots, from the position u in [0, 1] inside span j: every
