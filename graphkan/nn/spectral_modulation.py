@@ -146,10 +146,10 @@ class _DenseProduct(torch.autograd.Function):
         # first row of P^T grad, and every entry of its row of grad x^T), and redone on the
         # edge list or masked to P's pattern only when it met one: the rare case pays.
         graph = ctx.graph
-        graph = _Graph(graph.row, graph.col, graph.weight.detach(), graph.num_nodes)
         if need_x:
             grad_x = torch.matmul(dense.mT, grad)
             if not _product_finite(grad_x):
+                graph = graph._replace(weight=graph.weight.detach())
                 with torch.enable_grad():
                     leaf = x.detach().requires_grad_()
                     out = _edge_list_propagation(graph, leaf, ctx.s)
