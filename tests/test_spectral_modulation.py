@@ -178,6 +178,7 @@ def test_gradcheck(method):
     if method != "sparse":
         weight = (torch.rand(14, dtype=torch.float64) + 0.5).requires_grad_()
         assert torch.autograd.gradcheck(lambda x, w: module(x, edge_index, w), (x, weight))
+        assert torch.autograd.gradgradcheck(lambda x, w: module(x, edge_index, w), (x, weight))
 
 
 def test_sparse_refuses_weights_that_need_gradients():

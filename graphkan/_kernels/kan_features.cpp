@@ -171,6 +171,34 @@ inline void local_basis(const T* t, int64_t m, int64_t j, int k, T x, T* values,
     derivs[q] = static_cast<T>(k) * ((q >= 1 ? quotient[q - 1] : T(0)) - (q <= k - 1 ? quotient[q] : T(0)));
 }
 
+// The same with the reciprocals of the knot differences read from a table, inv[(L - 1) *
+// stride + a + k] = 1 / (t_{a+L} - t_a) (knots clamped as in `knot`), for the local route on
+// non-uniform grids: one division per de Boor step had become most of an evaluation's
+// time once the span search was a table lookup (SpanIndex).
+template <typename T>
+inline void local_basis_table(const T* t, int64_t m, int64_t j, int k, T x, T* values,
+                              T* derivs, const T* inv, int64_t stride) {
+  T left[kMaxOrder + 1], right[kMaxOrder + 1], quotient[kMaxOrder + 1];
+  values[0] = T(1);
+  for (int level = 1; level <= k; ++level) {
+    left[level] = x - knot(t, m, j + 1 - level);
+    right[level] = knot(t, m, j + level) - x;
+    const T* row = inv + (level - 1) * stride + k + (j + 1 - level);  // a = j + r + 1 - level
+    T saved = T(0);
+    for (int r = 0; r < level; ++r) {
+      const T temp = values[r] * row[r];
+      quotient[r] = temp;
+      values[r] = saved + right[r + 1] * temp;
+      saved = left[level - r] * temp;
+    }
+    values[level] = saved;
+  }
+  if (derivs == nullptr) return;
+  if (k == 0) { derivs[0] = T(0); return; }
+  for (int q = 0; q <= k; ++q)
+    derivs[q] = static_cast<T>(k) * ((q >= 1 ? quotient[q - 1] : T(0)) - (q <= k - 1 ? quotient[q] : T(0)));
+}
+
 // The same on equally spaced knots, from the position u in [0, 1] inside span j: every
 // de Boor denominator is level * h, so no division is left; cubic splines use the four
 // cardinal polynomials directly. Derivatives are with respect to x (hence inv_h).
@@ -1392,10 +1420,22 @@ WeightGrads unpack_grad(const torch::Tensor& grad, const torch::Tensor& spline,
 // outside the knots, or infinite), kNaN where x is NaN.
 constexpr int32_t kOutside = -1, kNaN = -2;
 
+//
+// On a non-uniform grid the span comes from the input's bucket index (`bucket`, see
+// SpanIndex) instead of a binary search over the knots, and de Boor's divisions become
+// products with the table of reciprocals (local_basis_table): a non-uniform grid cost the
+// local route far more than a uniform one (64 -> 64, 1024 rows, order 1, one thread, AMD
+// EPYC: G = 20 took 3.79 ms after update_grid, 1.99 ms on a uniform grid). With both, at
+// order 3 the step went from 4.19-4.41 to 3.86-3.92 ms at G = 20 and from 5.42-5.72 to
+// 4.75-5.12 ms at G = 100 (the G = 5 dense step: 2.8 ms). The span is the same: the
+// largest j <= m - 2 with t_j <= x.
 template <typename T>
 inline __attribute__((always_inline)) int32_t local_eval(const T* t, int64_t m, int k,
                                                          bool uniform, bool clamp, T xv,
-                                                         T* values, T* derivs) {
+                                                         T* values, T* derivs,
+                                                         const int32_t* bucket, double scale,
+                                                         int64_t buckets, const T* inv,
+                                                         int64_t stride) {
   if (std::isnan(xv)) return kNaN;
   bool clamped = false;
   if (clamp) {
@@ -1404,7 +1444,17 @@ inline __attribute__((always_inline)) int32_t local_eval(const T* t, int64_t m, 
     xv = c;
   }
   int64_t j;
-  if (!evaluate(t, m, k, uniform, xv, &j, values, derivs)) return kOutside;
+  if (bucket != nullptr) {
+    if (!(xv >= t[0] && xv <= t[m - 1])) return kOutside;
+    int64_t b = static_cast<int64_t>((double(xv) - double(t[0])) * scale);
+    b = b < 0 ? 0 : (b > buckets - 1 ? buckets - 1 : b);
+    j = bucket[b];  // a bucket's first span: at most a step or two from x's own
+    while (j < m - 2 && xv >= t[j + 1]) ++j;
+    while (j > 0 && xv < t[j]) --j;
+    local_basis_table(t, m, j, k, xv, values, derivs, inv, stride);
+  } else if (!evaluate(t, m, k, uniform, xv, &j, values, derivs)) {
+    return kOutside;
+  }
   if (clamped && derivs != nullptr) std::fill(derivs, derivs + k + 1, T(0));
   return static_cast<int32_t>(j);
 }
@@ -1435,6 +1485,55 @@ inline int64_t local_block(int64_t P, int64_t outs, int64_t bytes, int64_t in, i
 struct LocalGeometry {
   int64_t in, m, k, P, outs;
   bool uniform, clamp;
+  // The span index of a non-uniform grid (SpanIndex), null on a uniform one.
+  const int32_t* bucket = nullptr;
+  const double* scale = nullptr;
+  int64_t buckets = 0;
+  const void* inverse = nullptr;  // SpanIndex<T>::inverse, per input k rows of `stride`
+  int64_t stride = 0;
+};
+
+// Per input of a non-uniform grid, `buckets` = 2 (m - 1) equal buckets over [t_0, t_{m-1}]
+// and the span at each bucket's left edge: x's bucket gives a span within a step or two
+// of x's own (fewer buckets than spans would leave longer walks where knots crowd). Built
+// once per call in O(in m); 200 KB at 240 inputs and G = 100.
+template <typename T>
+struct SpanIndex {
+  std::vector<int32_t> bucket;
+  std::vector<double> scale;
+  std::vector<T> inverse;  // local_basis_table's reciprocals, (in, k, m + 2k)
+  int64_t buckets = 0, stride = 0, k = 0;
+
+  void build(const T* grid, int64_t in, int64_t m, int64_t order) {
+    k = order, stride = m + 2 * k;
+    inverse.assign(in * std::max<int64_t>(k, 1) * stride, T(0));
+    for (int64_t p = 0; p < in; ++p)
+      for (int64_t level = 1; level <= k; ++level)
+        for (int64_t a = -k; a < m + k; ++a) {
+          const T d = knot(grid + p * m, m, a + level) - knot(grid + p * m, m, a);
+          // zero only at pairs no evaluation reads (both beyond one end)
+          inverse[(p * k + level - 1) * stride + a + k] = d > T(0) ? T(1) / d : T(0);
+        }
+    buckets = 2 * (m - 1);
+    bucket.resize(in * buckets);
+    scale.resize(in);
+    for (int64_t p = 0; p < in; ++p) {
+      const T* t = grid + p * m;
+      const double low = double(t[0]), width = double(t[m - 1]) - low;
+      scale[p] = width > 0 ? double(buckets) / width : 0.0;
+      int64_t j = 0;
+      for (int64_t b = 0; b < buckets; ++b) {
+        const double edge = low + double(b) * width / double(buckets);
+        while (j < m - 2 && edge >= double(t[j + 1])) ++j;
+        bucket[p * buckets + b] = static_cast<int32_t>(j);
+      }
+    }
+  }
+
+  void attach(LocalGeometry& g) const {
+    g.bucket = bucket.data(), g.scale = scale.data(), g.buckets = buckets;
+    g.inverse = inverse.data(), g.stride = stride;
+  }
 };
 
 // Spans (and values, and derivatives) of the rows [r0, r1) and inputs [i0, i1) into the
@@ -1449,7 +1548,13 @@ inline __attribute__((always_inline)) void local_tile(const T* x, const T* grid,
     for (int64_t p = i0; p < i1; ++p) {
       const int64_t at = (r - r0) * cols + (p - i0);
       span[at] = local_eval(grid + p * g.m, g.m, K1 - 1, g.uniform, g.clamp, x[r * g.in + p],
-                            values + at * K1, derivs != nullptr ? derivs + at * K1 : derivs);
+                            values + at * K1, derivs != nullptr ? derivs + at * K1 : derivs,
+                            g.bucket != nullptr ? g.bucket + p * g.buckets : nullptr,
+                            g.bucket != nullptr ? g.scale[p] : 0.0, g.buckets,
+                            g.bucket != nullptr
+                                ? static_cast<const T*>(g.inverse) + p * (K1 - 1) * g.stride
+                                : static_cast<const T*>(nullptr),
+                            g.stride);
     }
 }
 
@@ -1889,9 +1994,20 @@ torch::Tensor local_forward(const torch::Tensor& x, const torch::Tensor& grid,
                             const torch::Tensor& base, const torch::Tensor& spline,
                             const torch::Tensor& scaler, const std::optional<torch::Tensor>& bias,
                             const Options& o) {
-  const LocalGeometry g = local_geometry(x, grid, spline, o);
+  LocalGeometry g = local_geometry(x, grid, spline, o);
   check_weights(base, spline, scaler);
   const int64_t rows = x.size(0), n = g.P - 2 * g.k;
+  SpanIndex<float> index32;
+  SpanIndex<double> index64;
+  if (!g.uniform) {
+    if (x.scalar_type() == at::kFloat) {
+      index32.build(grid.data_ptr<float>(), g.in, g.m, g.k);
+      index32.attach(g);
+    } else if (x.scalar_type() == at::kDouble) {
+      index64.build(grid.data_ptr<double>(), g.in, g.m, g.k);
+      index64.attach(g);
+    }
+  }
   torch::Tensor y;
   if (base.defined())
     y = bias.has_value() ? torch::addmm(*bias, silu_plane(x), base.t())
@@ -1937,9 +2053,20 @@ local_backward(const torch::Tensor& grad_out, const torch::Tensor& x, const torc
                const torch::Tensor& base, const torch::Tensor& spline_in,
                const torch::Tensor& scaler, const Options& o) {
   const torch::Tensor spline = spline_in.contiguous();
-  const LocalGeometry g = local_geometry(x, grid, spline, o);
+  LocalGeometry g = local_geometry(x, grid, spline, o);
   check_weights(base, spline, scaler);
   const int64_t rows = x.size(0), n = g.P - 2 * g.k;
+  SpanIndex<float> index32;
+  SpanIndex<double> index64;
+  if (!g.uniform) {
+    if (x.scalar_type() == at::kFloat) {
+      index32.build(grid.data_ptr<float>(), g.in, g.m, g.k);
+      index32.attach(g);
+    } else if (x.scalar_type() == at::kDouble) {
+      index64.build(grid.data_ptr<double>(), g.in, g.m, g.k);
+      index64.attach(g);
+    }
+  }
   const auto empty = torch::empty({0}, x.options());
   const torch::Tensor grad_bias = o.need_bias ? grad_out.sum(0) : empty;
   const bool need_scaler = scaler.defined() && o.need_scaler;
