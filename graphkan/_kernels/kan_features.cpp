@@ -149,45 +149,29 @@ inline Span<T> find_span(const T* t, int64_t m, T x, bool uniform) {
 // t_{j+r+1-k}), the second term of derivs[r] and the first of derivs[r + 1]. Dividing
 // again cost k (k + 1) more divisions per input, half of the evaluation's on a
 // non-uniform cubic grid (the local route evaluates every row and input this way).
-template <typename T>
-inline void local_basis(const T* t, int64_t m, int64_t j, int k, T x, T* values, T* derivs) {
+//
+// With `inv` (the local route on non-uniform grids: SpanIndex) the divisions are products
+// with its reciprocals, inv[(L - 1) * stride + a + k] = 1 / (t_{a+L} - t_a), knots clamped
+// as in `knot`: one division per de Boor step had become most of an evaluation's time once
+// the span search was a table lookup. A template parameter, not a test: with a run-time
+// test in the loop that route's step was 5 % slower (64 -> 64 after update_grid, G = 20).
+template <typename T, bool kTable = false>
+inline void local_basis(const T* t, int64_t m, int64_t j, int k, T x, T* values, T* derivs,
+                        const T* inv = nullptr, int64_t stride = 0) {
   T left[kMaxOrder + 1], right[kMaxOrder + 1], quotient[kMaxOrder + 1];
   values[0] = T(1);
   for (int level = 1; level <= k; ++level) {
     left[level] = x - knot(t, m, j + 1 - level);
     right[level] = knot(t, m, j + level) - x;
+    const T* reciprocal = kTable ? inv + (level - 1) * stride + k + (j + 1 - level) : inv;
     T saved = T(0);
     for (int r = 0; r < level; ++r) {
-      const T temp = values[r] / (right[r + 1] + left[level - r]);
+      T temp;
+      if constexpr (kTable)
+        temp = values[r] * reciprocal[r];
+      else
+        temp = values[r] / (right[r + 1] + left[level - r]);
       quotient[r] = temp;  // the last level's are kept
-      values[r] = saved + right[r + 1] * temp;
-      saved = left[level - r] * temp;
-    }
-    values[level] = saved;
-  }
-  if (derivs == nullptr) return;
-  if (k == 0) { derivs[0] = T(0); return; }
-  for (int q = 0; q <= k; ++q)
-    derivs[q] = static_cast<T>(k) * ((q >= 1 ? quotient[q - 1] : T(0)) - (q <= k - 1 ? quotient[q] : T(0)));
-}
-
-// The same with the reciprocals of the knot differences read from a table, inv[(L - 1) *
-// stride + a + k] = 1 / (t_{a+L} - t_a) (knots clamped as in `knot`), for the local route on
-// non-uniform grids: one division per de Boor step had become most of an evaluation's
-// time once the span search was a table lookup (SpanIndex).
-template <typename T>
-inline void local_basis_table(const T* t, int64_t m, int64_t j, int k, T x, T* values,
-                              T* derivs, const T* inv, int64_t stride) {
-  T left[kMaxOrder + 1], right[kMaxOrder + 1], quotient[kMaxOrder + 1];
-  values[0] = T(1);
-  for (int level = 1; level <= k; ++level) {
-    left[level] = x - knot(t, m, j + 1 - level);
-    right[level] = knot(t, m, j + level) - x;
-    const T* row = inv + (level - 1) * stride + k + (j + 1 - level);  // a = j + r + 1 - level
-    T saved = T(0);
-    for (int r = 0; r < level; ++r) {
-      const T temp = values[r] * row[r];
-      quotient[r] = temp;
       values[r] = saved + right[r + 1] * temp;
       saved = left[level - r] * temp;
     }
@@ -1423,7 +1407,7 @@ constexpr int32_t kOutside = -1, kNaN = -2;
 //
 // On a non-uniform grid the span comes from the input's bucket index (`bucket`, see
 // SpanIndex) instead of a binary search over the knots, and de Boor's divisions become
-// products with the table of reciprocals (local_basis_table): a non-uniform grid cost the
+// products with the table of reciprocals (local_basis): a non-uniform grid cost the
 // local route far more than a uniform one (64 -> 64, 1024 rows, order 1, one thread, AMD
 // EPYC: G = 20 took 3.79 ms after update_grid, 1.99 ms on a uniform grid). With both, at
 // order 3 the step went from 4.19-4.41 to 3.86-3.92 ms at G = 20 and from 5.42-5.72 to
@@ -1451,7 +1435,7 @@ inline __attribute__((always_inline)) int32_t local_eval(const T* t, int64_t m, 
     j = bucket[b];  // a bucket's first span: at most a step or two from x's own
     while (j < m - 2 && xv >= t[j + 1]) ++j;
     while (j > 0 && xv < t[j]) --j;
-    local_basis_table(t, m, j, k, xv, values, derivs, inv, stride);
+    local_basis<T, true>(t, m, j, k, xv, values, derivs, inv, stride);
   } else if (!evaluate(t, m, k, uniform, xv, &j, values, derivs)) {
     return kOutside;
   }
@@ -1501,7 +1485,7 @@ template <typename T>
 struct SpanIndex {
   std::vector<int32_t> bucket;
   std::vector<double> scale;
-  std::vector<T> inverse;  // local_basis_table's reciprocals, (in, k, m + 2k)
+  std::vector<T> inverse;  // local_basis's reciprocals, (in, k, m + 2k)
   int64_t buckets = 0, stride = 0, k = 0;
 
   void build(const T* grid, int64_t in, int64_t m, int64_t order) {
