@@ -1939,6 +1939,24 @@ void unpack_local_block(const T* gwb, const uint8_t* nan, const T* spline, const
   }
 }
 
+// The span index of a non-uniform grid in the grid's dtype, kept alive by the caller while
+// the loops read it through `g` (nothing on a uniform grid).
+struct LocalSpanIndex {
+  SpanIndex<float> f32;
+  SpanIndex<double> f64;
+
+  void attach(LocalGeometry& g, const torch::Tensor& grid) {
+    if (g.uniform) return;
+    if (grid.scalar_type() == at::kFloat) {
+      f32.build(grid.data_ptr<float>(), g.in, g.m, g.k);
+      f32.attach(g);
+    } else if (grid.scalar_type() == at::kDouble) {
+      f64.build(grid.data_ptr<double>(), g.in, g.m, g.k);
+      f64.attach(g);
+    }
+  }
+};
+
 LocalGeometry local_geometry(const torch::Tensor& x, const torch::Tensor& grid,
                              const torch::Tensor& spline, const Options& o) {
   check(x, grid, o);
@@ -1981,17 +1999,8 @@ torch::Tensor local_forward(const torch::Tensor& x, const torch::Tensor& grid,
   LocalGeometry g = local_geometry(x, grid, spline, o);
   check_weights(base, spline, scaler);
   const int64_t rows = x.size(0), n = g.P - 2 * g.k;
-  SpanIndex<float> index32;
-  SpanIndex<double> index64;
-  if (!g.uniform) {
-    if (x.scalar_type() == at::kFloat) {
-      index32.build(grid.data_ptr<float>(), g.in, g.m, g.k);
-      index32.attach(g);
-    } else if (x.scalar_type() == at::kDouble) {
-      index64.build(grid.data_ptr<double>(), g.in, g.m, g.k);
-      index64.attach(g);
-    }
-  }
+  LocalSpanIndex index;
+  index.attach(g, grid);
   torch::Tensor y;
   if (base.defined())
     y = bias.has_value() ? torch::addmm(*bias, silu_plane(x), base.t())
@@ -2040,17 +2049,8 @@ local_backward(const torch::Tensor& grad_out, const torch::Tensor& x, const torc
   LocalGeometry g = local_geometry(x, grid, spline, o);
   check_weights(base, spline, scaler);
   const int64_t rows = x.size(0), n = g.P - 2 * g.k;
-  SpanIndex<float> index32;
-  SpanIndex<double> index64;
-  if (!g.uniform) {
-    if (x.scalar_type() == at::kFloat) {
-      index32.build(grid.data_ptr<float>(), g.in, g.m, g.k);
-      index32.attach(g);
-    } else if (x.scalar_type() == at::kDouble) {
-      index64.build(grid.data_ptr<double>(), g.in, g.m, g.k);
-      index64.attach(g);
-    }
-  }
+  LocalSpanIndex index;
+  index.attach(g, grid);
   const auto empty = torch::empty({0}, x.options());
   const torch::Tensor grad_bias = o.need_bias ? grad_out.sum(0) : empty;
   const bool need_scaler = scaler.defined() && o.need_scaler;
