@@ -505,3 +505,35 @@ def test_the_operators_and_their_fakes_exist_before_the_kernels_load():
 def test_instruction_set_names_the_variant_in_use(isa):
     # Follows set_isa (the fixture lowers it), not only what the CPU supports.
     assert _kernels.instruction_set() == _kernels.ISA_NAMES[isa]
+
+
+@pytest.mark.parametrize("outs", [15, 16, 55])
+@pytest.mark.parametrize("bias", [True, False])
+@pytest.mark.parametrize("swapped", [0, 1])
+def test_the_output_product_swapped_or_not_is_the_reference(outs, bias, swapped):
+    """The layer's output product y = block @ W^T + b, computed directly or with the
+    operands swapped (y^T = W @ block^T, chosen on AMD processors at widths that are not a
+    multiple of 16; `set_swapped_products` forces either way): both equal the torch
+    reference, on the dense route (one tile and several) and the local route's SiLU branch."""
+    if not _kernels.available():
+        pytest.skip(f"fused kernels unavailable: {_kernels.unavailable_reason()}")
+    ops = torch.ops.graphkan
+    before = ops.set_swapped_products(swapped)
+    try:
+        torch.manual_seed(outs)
+        for grid_size, rows in ((5, 37), (5, 5000), (30, 37)):  # dense x2, then local
+            layer = KANLinear(9, outs, grid_size=grid_size, bias=bias).double()
+            if bias:
+                with torch.no_grad():
+                    layer.bias.normal_()  # zero at initialisation
+            x = torch.rand(rows, 9, dtype=torch.float64) * 2 - 1
+            spec = layer.kernel_spec
+            base = layer.base_weight if spec.silu else None
+            args = (x, layer.grid, base, layer.spline_weight, layer.spline_scaler,
+                    layer.bias if bias else None)  # fmt: skip
+            got = ops.kan_linear_forward(*args, spec.packed())
+            want = _kan_function.reference_kan_linear(*args, spec._replace(local=False))
+            torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+            assert got.is_contiguous()
+    finally:
+        ops.set_swapped_products(before)

@@ -1981,6 +1981,45 @@ T* local_block_buffer(int64_t elements, int slot) {
   return buffers[slot].data();
 }
 
+// y = a @ weight^T (+ bias) into `out` (a new tensor when `out` is undefined): the layer's
+// one product over its output width. MKL's sgemm on AMD processors (its kernels for other
+// vendors' CPUs) takes 2.3-2.7x as long for it when the width is not a multiple of 16, and
+// not with the operands swapped, y^T = weight @ a^T (AMD EPYC, one thread, 838 x 648
+// features: 510 against 224 us at 15 outputs, 826 against 602 us at 55; at 16 and 64 the
+// swap cost 5-8 %): there it is swapped, elsewhere not. Both sum the same products.
+// -1: the rule above; 0: never swapped; 1: swapped at every width that is not a multiple
+// of 16, whatever the processor (set_swapped_products: the tests run both ways anywhere).
+std::atomic<int> swapped_mode{-1};
+
+bool swapped_product(int64_t outs) {
+  const int mode = swapped_mode.load(std::memory_order_relaxed);
+  if (mode >= 0) return mode == 1 && outs % 16 != 0;
+#ifdef GRAPHKAN_X86
+  static const bool amd = __builtin_cpu_is("amd");
+  return amd && outs % 16 != 0;
+#else
+  return false;
+#endif
+}
+
+int64_t set_swapped_products(int64_t mode) {
+  return swapped_mode.exchange(mode < 0 ? -1 : (mode > 0 ? 1 : 0));
+}
+
+torch::Tensor output_product(const torch::Tensor& a, const torch::Tensor& weight,
+                             const std::optional<torch::Tensor>& bias, torch::Tensor out) {
+  if (swapped_product(weight.size(0))) {
+    const torch::Tensor yt = bias.has_value() ? torch::addmm(bias->unsqueeze(1), weight, a.t())
+                                              : torch::mm(weight, a.t());
+    if (!out.defined()) return yt.t().contiguous();
+    return out.copy_(yt.t());
+  }
+  if (!out.defined())
+    return bias.has_value() ? torch::addmm(*bias, a, weight.t()) : torch::mm(a, weight.t());
+  return bias.has_value() ? torch::addmm_out(out, *bias, a, weight.t())
+                          : torch::mm_out(out, a, weight.t());
+}
+
 // The SiLU branch's input x * sigmoid(x), the dense route's formula (one temporary: the
 // (rows, in) tensors of these dense parts are what the local route's memory grows with
 // rows by, 16 MB each at 16384 x 240).
@@ -2003,8 +2042,7 @@ torch::Tensor local_forward(const torch::Tensor& x, const torch::Tensor& grid,
   index.attach(g, grid);
   torch::Tensor y;
   if (base.defined())
-    y = bias.has_value() ? torch::addmm(*bias, silu_plane(x), base.t())
-                         : torch::mm(silu_plane(x), base.t());
+    y = output_product(silu_plane(x), base, bias, torch::Tensor());
   else if (bias.has_value())
     y = bias->expand({rows, g.outs}).contiguous();
   else
@@ -2193,21 +2231,16 @@ torch::Tensor kan_linear_forward(const torch::Tensor& x_in, const torch::Tensor&
   const int64_t rows = x.size(0), cols = weight.size(1);
   const int64_t tile = tile_rows(rows, cols, o);
   torch::Tensor buffer = scratch(workspace.block, tile, cols, x.options());
-  const torch::Tensor weight_t = weight.t();
   if (rows <= tile) {
     torch::Tensor block = features_into(x, grid, silu, o, buffer.narrow(0, 0, rows));
-    return bias.has_value() ? torch::addmm(*bias, block, weight_t) : torch::mm(block, weight_t);
+    return output_product(block, weight, bias, torch::Tensor());
   }
   torch::Tensor out = torch::empty({rows, weight.size(0)}, x.options());
   for (int64_t start = 0; start < rows; start += tile) {
     const int64_t count = std::min(tile, rows - start);
     torch::Tensor block =
         features_into(x.narrow(0, start, count), grid, silu, o, buffer.narrow(0, 0, count));
-    torch::Tensor target = out.narrow(0, start, count);
-    if (bias.has_value())
-      torch::addmm_out(target, *bias, block, weight_t);
-    else
-      torch::mm_out(target, block, weight_t);
+    output_product(block, weight, bias, out.narrow(0, start, count));
   }
   return out;
 }
@@ -2459,6 +2492,7 @@ TORCH_LIBRARY_FRAGMENT(graphkan, m) {
   m.def("release_workspace() -> ()", &release_workspace);
   m.def("workspace_bytes() -> int", &workspace_bytes);
   m.def("set_isa(int level) -> int", &set_isa);
+  m.def("set_swapped_products(int mode) -> int", &set_swapped_products);
   m.def("isa() -> int", &isa_in_use_level);
   m.def("option_names() -> str", &option_names);
   m.def("constants() -> str", &constants);
