@@ -389,7 +389,14 @@ SPEED_NOTE = (
     "feature block 9 times wider than its input (72 inputs x 9 functions) by 16 outputs, "
     "2.3 times the multiply-adds of the MLP's 72 -> 61 layer, and builds the basis "
     "besides; the wall-clock ratios move by about 0.1 from run to run on this shared "
-    "machine."
+    "machine. On an idle 2-core AMD EPYC VM (2026-12-24, "
+    "`benchmarks/results/molecules_epoch_epyc.md` and one more run of the same command) "
+    "gine_kan / gine first read 1.31 on one thread: MKL's sgemm on AMD processors takes "
+    "2.3-2.7x as long for the layer's output product when the width is not a multiple of "
+    "16 (gine_kan's is 15). With that product's operands swapped there (one thread), the "
+    "epoch ratios were 1.08-1.09 (gin_kan), 1.19-1.20 (gine_kan), 1.10 (gcn_kan) and "
+    "1.22-1.23 (graph_kan) on one thread, and 1.07-1.11, 1.19-1.26, 1.05-1.14 and "
+    "1.09-1.28 on two."
 )
 
 

@@ -1986,9 +1986,12 @@ T* local_block_buffer(int64_t elements, int slot) {
 // vendors' CPUs) takes 2.3-2.7x as long for it when the width is not a multiple of 16, and
 // not with the operands swapped, y^T = weight @ a^T (AMD EPYC, one thread, 838 x 648
 // features: 510 against 224 us at 15 outputs, 826 against 602 us at 55; at 16 and 64 the
-// swap cost 5-8 %): there it is swapped, elsewhere not. Both sum the same products.
+// swap cost 5-8 %): there it is swapped on one thread, elsewhere not. On two threads the
+// swap helped at 15 outputs (258 against 149 us) and hurt at 20 (155 against 169 us), so
+// it is left out there. Both orders sum the same products.
 // -1: the rule above; 0: never swapped; 1: swapped at every width that is not a multiple
-// of 16, whatever the processor (set_swapped_products: the tests run both ways anywhere).
+// of 16, whatever the processor and threads (set_swapped_products: the tests run both ways
+// anywhere).
 std::atomic<int> swapped_mode{-1};
 
 bool swapped_product(int64_t outs) {
@@ -1996,7 +1999,7 @@ bool swapped_product(int64_t outs) {
   if (mode >= 0) return mode == 1 && outs % 16 != 0;
 #ifdef GRAPHKAN_X86
   static const bool amd = __builtin_cpu_is("amd");
-  return amd && outs % 16 != 0;
+  return amd && outs % 16 != 0 && at::get_num_threads() == 1;
 #else
   return false;
 #endif
