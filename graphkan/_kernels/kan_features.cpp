@@ -1477,10 +1477,9 @@ struct LocalGeometry {
   int64_t stride = 0;
 };
 
-// Per input of a non-uniform grid, `buckets` = 2 (m - 1) equal buckets over [t_0, t_{m-1}]
-// and the span at each bucket's left edge: x's bucket gives a span within a step or two
-// of x's own (fewer buckets than spans would leave longer walks where knots crowd). Built
-// once per call in O(in m); 200 KB at 240 inputs and G = 100.
+// Per input of a non-uniform grid, `buckets` equal buckets over [t_0, t_{m-1}] (2 to 16
+// per span, see build) and the span at each bucket's left edge: x's bucket gives a span
+// within a step or two of x's own. Built once per call in O(in (m + buckets)).
 template <typename T>
 struct SpanIndex {
   std::vector<int32_t> bucket;
@@ -1498,7 +1497,11 @@ struct SpanIndex {
           // zero only at pairs no evaluation reads (both beyond one end)
           inverse[(p * k + level - 1) * stride + a + k] = d > T(0) ? T(1) / d : T(0);
         }
-    buckets = 2 * (m - 1);
+    // About 32K entries in all (128 KiB), between 2 and 16 buckets per span: where
+    // update_grid crowds the knots (the data's quantiles) a span is a fraction of the mean
+    // width, and each extra step of the walk below is a dependent compare and branch (with
+    // 2 per span the walk was a sixth of the backward's samples at 64 inputs, G = 20).
+    buckets = std::clamp<int64_t>(32768 / std::max<int64_t>(in, 1), 2 * (m - 1), 16 * (m - 1));
     bucket.resize(in * buckets);
     scale.resize(in);
     for (int64_t p = 0; p < in; ++p) {
