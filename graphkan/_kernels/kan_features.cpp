@@ -1409,9 +1409,9 @@ constexpr int32_t kOutside = -1, kNaN = -2;
 // SpanIndex) instead of a binary search over the knots, and de Boor's divisions become
 // products with the table of reciprocals (local_basis): a non-uniform grid cost the
 // local route far more than a uniform one (64 -> 64, 1024 rows, order 1, one thread, AMD
-// EPYC: G = 20 took 3.79 ms after update_grid, 1.99 ms on a uniform grid). With both, at
-// order 3 the step went from 4.19-4.41 to 3.86-3.92 ms at G = 20 and from 5.42-5.72 to
-// 4.75-5.12 ms at G = 100 (the G = 5 dense step: 2.8 ms). The span is the same: the
+// EPYC: G = 20 took 3.79 ms after update_grid, 1.99 ms on a uniform grid). With both, and
+// the bucket density of SpanIndex::build, G = 20 takes 2.18 ms at order 1 and 3.08-3.10 ms
+// at order 3 (from 4.19-4.41; the G = 5 dense step: 2.8-2.9 ms). The span is the same: the
 // largest j <= m - 2 with t_j <= x.
 template <typename T>
 inline __attribute__((always_inline)) int32_t local_eval(const T* t, int64_t m, int k,
