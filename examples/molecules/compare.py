@@ -37,6 +37,7 @@ from examples.molecules.train import (
     step_peak_memory_mb,
     train,
 )
+from graphkan.kernels import cpu_model
 
 __all__ = ["compare", "edge_score_table", "pair_verdicts", "summary_markdown"]
 
@@ -75,21 +76,10 @@ def _run(config: Config, device: str, data: dict | None = None) -> dict[str, Any
     }  # fmt: skip
 
 
-def _cpu_model() -> str:
-    """The CPU's model name (Linux's /proc/cpuinfo; elsewhere what platform knows)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def _machine() -> dict[str, Any]:
     import os
 
-    return {"platform": platform.platform(), "cpu": _cpu_model(), "cpus": os.cpu_count(),
+    return {"platform": platform.platform(), "cpu": cpu_model(), "cpus": os.cpu_count(),
             "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
             "loadavg": [round(v, 2) for v in os.getloadavg()]}  # fmt: skip
 

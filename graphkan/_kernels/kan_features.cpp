@@ -1414,12 +1414,19 @@ constexpr int32_t kOutside = -1, kNaN = -2;
 // at order 3 (from 4.19-4.41; the G = 5 dense step: 2.8-2.9 ms). The span is the same: the
 // largest j <= m - 2 with t_j <= x.
 template <typename T>
+struct InputSpanIndex {  // one input's part of a SpanIndex (below)
+  const int32_t* bucket;  // `buckets` spans, one per bucket's left edge
+  double scale;           // buckets per unit of x
+  int64_t buckets;
+  const T* inverse;  // local_basis's reciprocals, k rows of `stride`
+  int64_t stride;
+};
+
+template <typename T>
 inline __attribute__((always_inline)) int32_t local_eval(const T* t, int64_t m, int k,
                                                          bool uniform, bool clamp, T xv,
                                                          T* values, T* derivs,
-                                                         const int32_t* bucket, double scale,
-                                                         int64_t buckets, const T* inv,
-                                                         int64_t stride) {
+                                                         const InputSpanIndex<T>* index) {
   if (std::isnan(xv)) return kNaN;
   bool clamped = false;
   if (clamp) {
@@ -1428,14 +1435,14 @@ inline __attribute__((always_inline)) int32_t local_eval(const T* t, int64_t m, 
     xv = c;
   }
   int64_t j;
-  if (bucket != nullptr) {
+  if (index != nullptr) {
     if (!(xv >= t[0] && xv <= t[m - 1])) return kOutside;
-    int64_t b = static_cast<int64_t>((double(xv) - double(t[0])) * scale);
-    b = b < 0 ? 0 : (b > buckets - 1 ? buckets - 1 : b);
-    j = bucket[b];  // a bucket's first span: at most a step or two from x's own
+    int64_t b = static_cast<int64_t>((double(xv) - double(t[0])) * index->scale);
+    b = b < 0 ? 0 : (b > index->buckets - 1 ? index->buckets - 1 : b);
+    j = index->bucket[b];  // a bucket's first span: at most a step or two from x's own
     while (j < m - 2 && xv >= t[j + 1]) ++j;
     while (j > 0 && xv < t[j]) --j;
-    local_basis<T, true>(t, m, j, k, xv, values, derivs, inv, stride);
+    local_basis<T, true>(t, m, j, k, xv, values, derivs, index->inverse, index->stride);
   } else if (!evaluate(t, m, k, uniform, xv, &j, values, derivs)) {
     return kOutside;
   }
@@ -1534,14 +1541,13 @@ inline __attribute__((always_inline)) void local_tile(const T* x, const T* grid,
   for (int64_t r = r0; r < r1; ++r)
     for (int64_t p = i0; p < i1; ++p) {
       const int64_t at = (r - r0) * cols + (p - i0);
+      InputSpanIndex<T> index{};
+      if (g.bucket != nullptr)
+        index = {g.bucket + p * g.buckets, g.scale[p], g.buckets,
+                 static_cast<const T*>(g.inverse) + p * g.k * g.stride, g.stride};
       span[at] = local_eval(grid + p * g.m, g.m, K1 - 1, g.uniform, g.clamp, x[r * g.in + p],
                             values + at * K1, derivs != nullptr ? derivs + at * K1 : derivs,
-                            g.bucket != nullptr ? g.bucket + p * g.buckets : nullptr,
-                            g.bucket != nullptr ? g.scale[p] : 0.0, g.buckets,
-                            g.bucket != nullptr
-                                ? static_cast<const T*>(g.inverse) + p * (K1 - 1) * g.stride
-                                : static_cast<const T*>(nullptr),
-                            g.stride);
+                            g.bucket != nullptr ? &index : nullptr);
     }
 }
 

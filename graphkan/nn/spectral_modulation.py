@@ -149,10 +149,10 @@ class _DenseProduct(torch.autograd.Function):
         if need_x:
             grad_x = torch.matmul(dense.mT, grad)
             if not _product_finite(grad_x):
-                graph = graph._replace(weight=graph.weight.detach())
+                constant = graph._replace(weight=graph.weight.detach())
                 with torch.enable_grad():
                     leaf = x.detach().requires_grad_()
-                    out = _edge_list_propagation(graph, leaf, ctx.s)
+                    out = _edge_list_propagation(constant, leaf, ctx.s)
                     (grad_x,) = torch.autograd.grad(out, leaf, grad)
         if need_dense:
             grad_dense = torch.matmul(grad, x.mT)
