@@ -17,6 +17,7 @@ from hypothesis import settings
 
 from graphkan import _kernels
 from graphkan.nn import _kan_function
+from graphkan.nn import spectral_modulation as _spectral_modulation
 
 KAN_BACKENDS = ["kernels", "torch"]
 
@@ -84,6 +85,17 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     # own full collections walked it too. Objects made later are collected as usual.
     gc.collect()
     gc.freeze()
+
+
+@pytest.fixture(params=["pattern", "matmul"])
+def dense_route(request, monkeypatch):
+    """SpectralModulation's dense method by the kernel over P's non-zeros (at any fill,
+    where the kernels are loaded) or by torch.matmul with its no-mixing check (never)."""
+    if request.param == "pattern" and not _kernels.available():
+        pytest.skip(f"fused kernels unavailable: {_kernels.unavailable_reason()}")
+    threshold = 1.0 if request.param == "pattern" else -1.0
+    monkeypatch.setattr(_spectral_modulation, "PATTERN_MAX_FILL", threshold)
+    return request.param
 
 
 @pytest.fixture(params=[2, 1, 0], ids=["avx512", "avx2", "baseline"])

@@ -236,7 +236,7 @@ def test_bad_inputs():
         module(x, [[0, 1], [1, 0]])
 
 
-def test_non_finite_features():
+def test_non_finite_features(dense_route):
     """Documented: every method confines a NaN to its two-hop neighbourhood (the dense
     product takes the edge list for non-finite features), never to other samples."""
     x = torch.randn(2, 6, 1)
@@ -433,7 +433,7 @@ def _three_graphs():
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")], ids=["nan", "inf"])
 @pytest.mark.parametrize("method", ["auto", "dense", "sparse", "message_passing"])
-def test_non_finite_graph_stays_in_its_graph(method, bad):
+def test_non_finite_graph_stays_in_its_graph(method, bad, dense_route):
     """A NaN or inf in one node of graph 0 never reaches the other graphs of the batch:
     their outputs, the gradients of their features and of their edge weights are those of
     a batch without it (on every method; the dense product used to make every row NaN)."""
@@ -465,7 +465,7 @@ def test_non_finite_graph_stays_in_its_graph(method, bad):
 
 
 @pytest.mark.parametrize("method", ["auto", "dense", "sparse", "message_passing"])
-def test_non_finite_component_of_a_shared_graph(method):
+def test_non_finite_component_of_a_shared_graph(method, dense_route):
     """The same for a [B, N, F] batch on one graph of two components: a NaN in component
     0 of sample 0 (in x, and an inf in the incoming gradient) reaches neither component 1
     nor the other sample, in the outputs and in the gradients of x."""

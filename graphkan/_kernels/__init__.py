@@ -353,6 +353,9 @@ _SCHEMAS = {
     "kan_features": "(Tensor x, Tensor grid, bool silu, int[] options) -> Tensor",
     "kan_features_grad_x": "(Tensor x, Tensor grid, Tensor(a!) grad, bool silu, "
     "int[] options) -> Tensor",
+    # SpectralModulation's dense product over P's non-zeros, P in CSR form (graphkan/nn/
+    # spectral_modulation.py): out[..., i, :] = sum_{j: P[i, j] != 0} P[i, j] x[..., j, :].
+    "pattern_product": "(Tensor start, Tensor column, Tensor value, Tensor x) -> Tensor",
 }
 _LIBRARY = torch.library.Library("graphkan", "FRAGMENT")  # kept: dropping it undefines them
 for _name, _schema in _SCHEMAS.items():
@@ -398,6 +401,11 @@ def _fake_backward(
 
 torch.library.register_fake("graphkan::kan_linear_forward", _fake_forward, lib=_LIBRARY)
 torch.library.register_fake("graphkan::kan_linear_backward", _fake_backward, lib=_LIBRARY)
+torch.library.register_fake(
+    "graphkan::pattern_product",
+    lambda start, column, value, x: torch.empty_like(x, memory_format=torch.contiguous_format),
+    lib=_LIBRARY,
+)
 
 
 # --------------------------------------------------------------------- flop formulas

@@ -2491,6 +2491,146 @@ int64_t parallel_threads(int64_t rows, int64_t grain) {
   return __builtin_popcountll(seen.load());
 }
 
+// ------------------------------------------------------------ dense propagation product
+// SpectralModulation's dense route: out[b] = P @ x[b] for an N x N matrix P shared by a
+// batch of [N, F] blocks, summed over P's non-zero entries only, which the layer hands
+// over in CSR form (built once per graph with the operator, not at each call). Skipping
+// the zeros is what keeps a NaN or inf of one graph (or of one component of a graph) out
+// of every other: a BLAS product multiplies them too, and 0 * inf is NaN. It is also where
+// the time goes: a skeleton's P has about 5 non-zeros in a row of 16, so the product does
+// a third of a dense one's multiply-adds (graphkan/nn/spectral_modulation.py says when the
+// layer takes this route, measured).
+
+template <typename T>
+struct MatrixRows {  // CSR: row i's entries are column[start[i]:start[i+1]], value[...]
+  const int64_t* start;
+  const int64_t* column;
+  const T* value;
+};
+
+// Output rows [begin, end) of the flattened [batch * N, F] result: each is a sum of the
+// rows of its block of x that P's row names, F wide, four vectors at a time (the
+// accumulators stay in registers across the row's non-zeros), then one, then scalars.
+template <typename T, int L>
+inline __attribute__((always_inline)) void matrix_rows(const MatrixRows<T>& m, const T* x,
+                                                       T* out, int64_t n, int64_t f,
+                                                       int64_t begin, int64_t end) {
+  using V = Vec<T, L>;
+  for (int64_t r = begin; r < end; ++r) {
+    const T* block = x + (r / n) * n * f;
+    const int64_t i = r % n, first = m.start[i], last = m.start[i + 1];
+    T* o = out + r * f;
+    int64_t c = 0;
+    for (; c + 4 * L <= f; c += 4 * L) {
+      V a0{}, a1{}, a2{}, a3{};
+      for (int64_t z = first; z < last; ++z) {
+        const T* src = block + m.column[z] * f + c;
+        const V v = V{} + m.value[z];
+        a0 += v * load<T, L>(src);
+        a1 += v * load<T, L>(src + L);
+        a2 += v * load<T, L>(src + 2 * L);
+        a3 += v * load<T, L>(src + 3 * L);
+      }
+      store<T, L>(o + c, a0);
+      store<T, L>(o + c + L, a1);
+      store<T, L>(o + c + 2 * L, a2);
+      store<T, L>(o + c + 3 * L, a3);
+    }
+    for (; c + L <= f; c += L) {
+      V a{};
+      for (int64_t z = first; z < last; ++z)
+        a += (V{} + m.value[z]) * load<T, L>(block + m.column[z] * f + c);
+      store<T, L>(o + c, a);
+    }
+    for (; c < f; ++c) {
+      T a = 0;
+      for (int64_t z = first; z < last; ++z) a += m.value[z] * block[m.column[z] * f + c];
+      o[c] = a;
+    }
+  }
+}
+
+template <typename T>
+__attribute__((noinline)) void matrix_rows_baseline(const MatrixRows<T>& m, const T* x, T* out,
+                                                    int64_t n, int64_t f, int64_t begin,
+                                                    int64_t end) {
+  matrix_rows<T, 16 / sizeof(T)>(m, x, out, n, f, begin, end);
+}
+
+#ifdef GRAPHKAN_X86
+template <typename T>
+__attribute__((target("avx2,fma"), noinline)) void matrix_rows_avx2(
+    const MatrixRows<T>& m, const T* x, T* out, int64_t n, int64_t f, int64_t begin,
+    int64_t end) {
+  matrix_rows<T, 32 / sizeof(T)>(m, x, out, n, f, begin, end);
+}
+
+template <typename T>
+__attribute__((target("avx512f,avx512vl,avx512dq,avx2,fma"), noinline)) void matrix_rows_avx512(
+    const MatrixRows<T>& m, const T* x, T* out, int64_t n, int64_t f, int64_t begin,
+    int64_t end) {
+  matrix_rows<T, 64 / sizeof(T)>(m, x, out, n, f, begin, end);
+}
+#endif
+
+template <typename T>
+void matrix_rows_dispatch(const MatrixRows<T>& m, const T* x, T* out, int64_t n, int64_t f,
+                          int64_t begin, int64_t end) {
+#ifdef GRAPHKAN_X86
+  const int level = isa_level();
+  if (level == 2) return matrix_rows_avx512<T>(m, x, out, n, f, begin, end);
+  if (level == 1) return matrix_rows_avx2<T>(m, x, out, n, f, begin, end);
+#endif
+  matrix_rows_baseline<T>(m, x, out, n, f, begin, end);
+}
+
+// out[..., i, :] = sum over z in [start[i], start[i+1]) of value[z] * x[..., column[z], :]:
+// a CSR matrix (P's non-zeros) times each [N, F] block of x.
+torch::Tensor pattern_product(const torch::Tensor& start, const torch::Tensor& column,
+                              const torch::Tensor& value, const torch::Tensor& x) {
+  TORCH_CHECK(start.dim() == 1 && start.numel() >= 1 && start.scalar_type() == torch::kLong,
+              "pattern_product: start must be an int64 vector [N + 1], got ",
+              start.scalar_type(), " of shape ", start.sizes());
+  const int64_t n = start.numel() - 1;
+  TORCH_CHECK(x.dim() >= 2 && x.size(-2) == n, "pattern_product: x must be [..., ", n,
+              ", F] for a CSR matrix of ", n, " rows, got ", x.sizes());
+  TORCH_CHECK(x.scalar_type() == torch::kFloat || x.scalar_type() == torch::kDouble,
+              "pattern_product: x must be float32 or float64, got ", x.scalar_type());
+  TORCH_CHECK(value.scalar_type() == x.scalar_type(), "pattern_product: value and x must have ",
+              "one dtype, got ", value.scalar_type(), " and ", x.scalar_type());
+  TORCH_CHECK(column.scalar_type() == torch::kLong && column.dim() == 1 && value.dim() == 1 &&
+                  column.numel() == value.numel(),
+              "pattern_product: column (int64) and value must be vectors of one length, got ",
+              column.sizes(), " and ", value.sizes());
+  const torch::Tensor sc = start.contiguous(), cc = column.contiguous(), vc = value.contiguous();
+  const torch::Tensor xc = x.contiguous();
+  const int64_t* s = sc.data_ptr<int64_t>();
+  const int64_t* c = cc.data_ptr<int64_t>();
+  const int64_t nnz = cc.numel();
+  // Out-of-range indices would read outside x: refused (O(N + nnz), once per call).
+  TORCH_CHECK(s[0] == 0 && s[n] == nnz, "pattern_product: start must run from 0 to ", nnz,
+              ", got ", s[0], " to ", s[n]);
+  for (int64_t i = 0; i < n; ++i)
+    TORCH_CHECK(s[i] <= s[i + 1], "pattern_product: start must not decrease (row ", i, ")");
+  for (int64_t z = 0; z < nnz; ++z)
+    TORCH_CHECK(c[z] >= 0 && c[z] < n, "pattern_product: column ", c[z], " out of [0, ", n, ")");
+  torch::Tensor out = torch::empty_like(xc);
+  const int64_t f = x.size(-1), rows = n == 0 || f == 0 ? 0 : xc.numel() / f;
+  if (rows == 0) return out;
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "pattern_product", [&] {
+    const MatrixRows<scalar_t> m{s, c, vc.data_ptr<scalar_t>()};
+    const int64_t per_row = std::max<int64_t>(1, f * nnz / std::max<int64_t>(n, 1));
+    // At least ~32K multiply-adds per task: starting a thread costs more than a small one.
+    const int64_t grain = std::max<int64_t>(1, (int64_t(1) << 15) / per_row);
+    const scalar_t* src = xc.data_ptr<scalar_t>();
+    scalar_t* dst = out.data_ptr<scalar_t>();
+    at::parallel_for(0, rows, grain, [&](int64_t begin, int64_t end) {
+      matrix_rows_dispatch<scalar_t>(m, src, dst, n, f, begin, end);
+    });
+  });
+  return out;
+}
+
 }  // namespace
 
 // One route in: torch.library operators, called the same way in eager code and under
@@ -2520,4 +2660,5 @@ TORCH_LIBRARY_IMPL(graphkan, CPU, m) {
   m.impl("kan_linear_backward", &kan_linear_backward);
   m.impl("kan_features", &kan_features);
   m.impl("kan_features_grad_x", &kan_features_grad_x);
+  m.impl("pattern_product", &pattern_product);
 }

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor
 from torch_geometric.nn.conv import MessagePassing
 
+from graphkan import _kernels
 from graphkan._deploy import refuse_torchscript
 from graphkan.nn._pyg import check_devices
 
@@ -26,6 +27,12 @@ _HALF = (torch.float16, torch.bfloat16)
 DENSE_MAX_NODES = 4096
 DENSE_ALWAYS_NODES = 256
 DENSE_DENSITY_FACTOR = 10.0
+# The dense method multiplies by P's non-zeros only (graphkan::pattern_product, CSR) where
+# at most this fraction of P is non-zero: measured against torch.matmul (MKL) on the idle
+# 2-core EPYC, 1 and 2 threads, it is 3.2-3.8x faster on a 16-joint skeleton (5 non-zeros
+# in a row of 16), 9-17x at a fill of 0.07, even at 0.6 and slower above (1.6-1.8x at a
+# full P), where the product stays torch.matmul's with its no-mixing check.
+PATTERN_MAX_FILL = 0.5
 
 
 class _Graph(NamedTuple):
@@ -119,6 +126,40 @@ def _pattern(graph: _Graph) -> Tensor:
     return (adj + adj @ adj) > 0
 
 
+class _Pattern(NamedTuple):
+    """``P`` and ``P^T`` by their non-zeros, in CSR form (``start``, ``column``, ``value``):
+    the operands of ``graphkan::pattern_product``, built once with the operator."""
+
+    forward: tuple[Tensor, Tensor, Tensor]
+    transposed: tuple[Tensor, Tensor, Tensor]
+
+
+def _csr_of_nonzeros(matrix: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    row, column = matrix.nonzero(as_tuple=True)  # row-major order: CSR's
+    counts = torch.bincount(row, minlength=matrix.size(0))
+    start = torch.cat([counts.new_zeros(1), counts.cumsum(0)])
+    return start, column, matrix[row, column]
+
+
+def _pattern_of(dense: Tensor) -> _Pattern | None:
+    """The CSR operands of the kernel product for ``dense``, or ``None`` where it does not
+    apply: no kernels, not CPU float32 / float64, traced code, or more than
+    ``PATTERN_MAX_FILL`` of ``P`` non-zero (there torch.matmul is faster)."""
+    if (
+        dense.device.type != "cpu"
+        or dense.dtype not in (torch.float32, torch.float64)
+        or torch.compiler.is_compiling()
+        or torch.jit.is_tracing()
+        or torch._C._functorch.is_functorch_wrapped_tensor(dense)
+        or not _kernels.available()
+    ):
+        return None
+    constant = dense.detach()
+    if torch.count_nonzero(constant).item() > PATTERN_MAX_FILL * constant.numel():
+        return None
+    return _Pattern(_csr_of_nonzeros(constant), _csr_of_nonzeros(constant.mT))
+
+
 class _DenseProduct(torch.autograd.Function):
     """``P @ x`` whose backward keeps each graph's gradients to itself.
 
@@ -132,9 +173,13 @@ class _DenseProduct(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx: Any, dense: Tensor, x: Tensor, graph: _Graph, s: float) -> Tensor:  # type: ignore[override]
+    def forward(  # type: ignore[override]
+        ctx: Any, dense: Tensor, x: Tensor, graph: _Graph, s: float, pattern: _Pattern | None
+    ) -> Tensor:
         ctx.save_for_backward(dense, x)
-        ctx.graph, ctx.s = graph, s
+        ctx.graph, ctx.s, ctx.pattern = graph, s, pattern
+        if pattern is not None:
+            return torch.ops.graphkan.pattern_product(*pattern.forward, x)
         return torch.matmul(dense, x)
 
     @staticmethod
@@ -145,8 +190,13 @@ class _DenseProduct(torch.autograd.Function):
         # Each product is checked after it is made (a NaN or inf in ``grad`` reaches the
         # first row of P^T grad, and every entry of its row of grad x^T), and redone on the
         # edge list or masked to P's pattern only when it met one: the rare case pays.
-        graph = ctx.graph
-        if need_x:
+        graph, pattern = ctx.graph, ctx.pattern
+        # The kernel has no derivative of its own: backward(create_graph=True) (grad mode
+        # on here) takes the differentiable product.
+        if need_x and pattern is not None and not torch.is_grad_enabled():
+            # P^T's non-zeros only: nothing crosses, nothing to check.
+            grad_x = torch.ops.graphkan.pattern_product(*pattern.transposed, grad)
+        elif need_x:
             grad_x = torch.matmul(dense.mT, grad)
             if not _product_finite(grad_x):
                 constant = graph._replace(weight=graph.weight.detach())
@@ -158,10 +208,11 @@ class _DenseProduct(torch.autograd.Function):
             grad_dense = torch.matmul(grad, x.mT)
             if grad_dense.dim() == 3:
                 grad_dense = grad_dense.sum(0)
-            # N x N: a full check costs 1/F of the product (x is finite, see forward).
+            # N x N: a full check costs 1/F of the product. A NaN or inf in x (which the
+            # pattern product keeps) or in grad fills whole rows and columns: masked.
             if not _all_finite(grad_dense):
                 grad_dense = torch.where(_pattern(graph), grad_dense, 0.0)
-        return grad_dense, grad_x, None, None
+        return grad_dense, grad_x, None, None, None
 
 
 def _add_missing_self_loops(graph: _Graph) -> _Graph:
@@ -507,7 +558,8 @@ class SpectralModulation(MessagePassing):
         method = self._choose(graph)
         if method == "dense":
             # The edge list stays beside P: non-finite features take it (see _dense_apply).
-            op: object = (self._dense_propagation(graph), graph)
+            dense = self._dense_propagation(graph)
+            op: object = (dense, graph, _pattern_of(dense))
         elif method == "sparse":
             if graph.weight.requires_grad:
                 raise ValueError(
@@ -597,16 +649,21 @@ class SpectralModulation(MessagePassing):
         mixed = torch.lerp(x, first, self.s)
         return self.propagate(edges, x=mixed, edge_weight=graph.weight)
 
-    def _dense_apply(self, dense: Tensor, graph: _Graph, x: Tensor) -> Tensor:
+    def _dense_apply(
+        self, dense: Tensor, graph: _Graph, pattern: _Pattern | None, x: Tensor
+    ) -> Tensor:
         """``P @ x``, without letting a non-finite value cross between graphs.
 
-        The product multiplies every zero of ``P`` as well, and ``0 * inf`` is NaN: one NaN
-        in one graph of a batch (or one component of a graph) would reach every row. A
+        A BLAS product multiplies every zero of ``P`` as well, and ``0 * inf`` is NaN: one
+        NaN in one graph of a batch (or one component of a graph) would reach every row.
+        Where the kernels run (CPU float32 / float64, ``P`` at most ``PATTERN_MAX_FILL``
+        non-zero) the product sums over ``P``'s non-zeros only (``pattern``), forward and
+        backward, so a NaN reaches only the rows that ``P`` links it to. Otherwise a
         product that met a non-finite ``x`` (its first row tells) is redone on the edge
-        list, whose sums hold only the neighbours, as on the sparse methods; the backward
-        does the same for a non-finite gradient (:class:`_DenseProduct`). Not in compiled
-        code, under :mod:`torch.func` or on ``meta``, where no value can be read: a plain
-        product.
+        list, whose sums hold only the neighbours, as on the sparse methods, and the
+        backward does the same for a non-finite gradient (:class:`_DenseProduct`). Not in
+        compiled code, under :mod:`torch.func` or on ``meta``, where no value can be read:
+        a plain product.
         """
         if (
             torch.compiler.is_compiling()
@@ -614,8 +671,14 @@ class SpectralModulation(MessagePassing):
             or torch._C._functorch.is_functorch_wrapped_tensor(x)
         ):
             return torch.matmul(dense, x)
+        if pattern is not None and x.dtype != dense.dtype:
+            pattern = None
         if torch.is_grad_enabled() and (x.requires_grad or dense.requires_grad):
-            product = _DenseProduct.apply(dense, x, graph, self.s)
+            product = _DenseProduct.apply(dense, x, graph, self.s, pattern)
+            if pattern is not None:
+                return product
+        elif pattern is not None:
+            return torch.ops.graphkan.pattern_product(*pattern.forward, x)
         else:
             product = torch.matmul(dense, x)
         # The check reads the product's first row, not all of x (see _product_finite).
