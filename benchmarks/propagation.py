@@ -6,7 +6,9 @@ from skeleton batches (one 16-joint graph shared by ``B`` samples, ``x`` of shap
 ``x`` of shape ``[N, F]``). Methods:
 
 - ``graphkan auto`` / ``graphkan dense`` / ``graphkan sparse``: ``SpectralModulation``
-  (``cached=True``, the graph is static) with ``method=`` forced or automatic;
+  (``cached=True``, the graph is static) with ``method=`` forced or automatic (the dense
+  method multiplies by ``P``'s non-zeros only where the kernels run and ``P`` is at most
+  half non-zero, as on the skeleton: ``graphkan::pattern_product``);
 - ``dense P (precomputed)``: ``P`` built once as a dense matrix, then one broadcast
   ``torch.matmul`` (the reference for skeleton batches);
 - ``torch.sparse CSR x2``: ``Â`` as a CSR matrix (block-diagonal for batches), two

@@ -296,7 +296,11 @@ class SpectralModulation(MessagePassing):
 
     - ``"dense"``: :math:`\mathbf{P}` is built as an :math:`N \times N` matrix and applied
       with one (batched) matrix product. Best for small graphs such as a skeleton shared
-      by a batch ``[B, N, F]``.
+      by a batch ``[B, N, F]``. With graphkan's kernels (CPU float32/float64, eager) a
+      :math:`\mathbf{P}` at most half non-zero is applied by its non-zeros only
+      (``graphkan::pattern_product``, forward and backward): a skeleton's
+      :math:`\mathbf{P}` has about 5 in a row of 16, and the product is 3-4x faster than
+      ``torch.matmul``; a fuller one keeps ``torch.matmul``.
     - ``"sparse"``: two products with :math:`\hat{\mathbf{A}}` in CSR form, right to
       left, :math:`\hat{\mathbf{A}}((1-s)\mathbf{X} + s\hat{\mathbf{A}}\mathbf{X})`;
       :math:`\hat{\mathbf{A}}^2` is never formed; memory :math:`O(NF + E)`.
@@ -335,10 +339,11 @@ class SpectralModulation(MessagePassing):
     Non-finite features are not hidden, and stay in their graph: on every method a NaN or
     inf reaches the nodes within two hops, never another graph of a mini-batch (another
     component) nor another sample of ``[B, N, F]``, in the outputs and in the gradients.
-    The dense product would spread it everywhere (:math:`0 \cdot \text{NaN} =
-    \text{NaN}`), so a non-finite ``x`` (or incoming gradient) is propagated through the
-    edge list instead; telling costs one sum of ``x`` per call (measured: about 1-8 % of
-    a ``GraphKANConv`` layer on 17 nodes, within the noise of a 2-core VM). Compiled code,
+    A dense matrix product would spread it everywhere (:math:`0 \cdot \text{NaN} =
+    \text{NaN}`): the kernel product never multiplies a zero of :math:`\mathbf{P}`, and
+    where ``torch.matmul`` applies :math:`\mathbf{P}` a product that met a non-finite
+    ``x`` (or incoming gradient) is propagated through the edge list instead (telling
+    reads the product's first row, :math:`1/N` of it). Compiled code,
     :mod:`torch.func` transforms and the ``meta`` device keep the plain dense product
     (there, use ``method="sparse"`` for batches that may hold non-finite values).
 
