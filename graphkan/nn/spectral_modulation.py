@@ -30,8 +30,9 @@ DENSE_DENSITY_FACTOR = 10.0
 # The dense method multiplies by P's non-zeros only (graphkan::pattern_product, CSR) where
 # at most this fraction of P is non-zero: measured against torch.matmul (MKL) on the idle
 # 2-core EPYC, 1 and 2 threads, it is 3.2-3.8x faster on a 16-joint skeleton (5 non-zeros
-# in a row of 16), 9-17x at a fill of 0.07, even at 0.6 and slower above (1.6-1.8x at a
-# full P), where the product stays torch.matmul's with its no-mixing check.
+# in a row of 16), 6-11x at a fill of 0.07 (N = 256, 1024), 0.8-1.1x the time at 0.6 and
+# 1.6-1.8x at a full P (benchmarks/results/issue23_before_after.md), so above this fill
+# the product stays torch.matmul's, with its no-mixing check.
 PATTERN_MAX_FILL = 0.5
 
 
