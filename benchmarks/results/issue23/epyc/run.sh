@@ -4,7 +4,7 @@
 # from a git worktree, variants alternated per round (B A / A B), one thing at a time.
 #   BEFORE=/path/to/worktree-at-f233f39 AFTER=/path/to/worktree-at-main bash run.sh 1 2
 set -euo pipefail
-OUT="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+OUT="${OUT:-$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)}"  # where results go
 PY="${PY:-python}"
 log() { echo "$(date -u +%FT%T) $* load $(cut -d' ' -f1-3 /proc/loadavg)" >> "$OUT/run_log.txt"; }
 bench() {  # variant tree name round
