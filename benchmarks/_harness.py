@@ -1,9 +1,13 @@
 """Shared machinery for the benchmark scripts: timing, memory, environment, output.
 
-Timing is *interleaved*: every repetition runs each method once, round-robin, with the
-starting method rotated from one round to the next. On a shared machine the load then
-falls on all methods alike, so the ratios between them stay meaningful even when the
-absolute times drift. Each sample repeats its method ``number`` times, chosen so one
+Timing is *interleaved*: every repetition runs each method once, in an order that changes
+from one round to the next (:func:`round_orders`: each method starts as often as any
+other, and follows each other method as often). On a shared machine the load then falls
+on all methods alike, so the ratios between them stay meaningful even when the absolute
+times drift; and no method always runs right after the same one, whose freed buffers the
+allocator may have returned to the system (measured: the method after ``torch.sparse CSR
+x2`` in ``propagation.py``'s B = 1024 forward paid 30-40 % for re-faulting them, whichever
+it was, under a plain rotation, which keeps each method's predecessor). Each sample repeats its method ``number`` times, chosen so one
 sample lasts at least ``min_sample_s`` (the clock's resolution and Python's overhead
 then do not matter), and reports the time per call.
 
@@ -197,6 +201,24 @@ def _time_once(fn: Callable[[], Any], number: int) -> float:
     return (time.perf_counter() - start) / number
 
 
+def round_orders(count: int) -> list[list[int]]:
+    """Orders of ``count`` methods, one per round, cycled: a Williams design, in which each
+    method comes first once and follows each other method once per ``count`` rounds
+    (twice per ``2 * count`` for an odd ``count``, whose rows are also run reversed)."""
+    first, low, high = [0], 1, count - 1
+    for position in range(1, count):
+        if position % 2:
+            first.append(low)
+            low += 1
+        else:
+            first.append(high)
+            high -= 1
+    rows = [[(index + shift) % count for index in first] for shift in range(count)]
+    if count % 2:
+        rows += [row[::-1] for row in rows]
+    return rows
+
+
 def interleaved(
     methods: dict[str, Callable[[], Any]],
     reps: int,
@@ -207,7 +229,7 @@ def interleaved(
     slow_s: float = 1.0,
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Stats]:
-    """Time several zero-argument callables round-robin.
+    """Time several zero-argument callables interleaved, in :func:`round_orders`.
 
     Args:
         methods: Name -> callable doing one unit of work (e.g. one forward+backward).
@@ -244,13 +266,13 @@ def interleaved(
     if max_total_s is not None and per_round * reps > max_total_s:
         reps = max(min_reps, int(max_total_s / max(per_round, 1e-9)))
     samples: dict[str, list[float]] = {name: [] for name in names}
+    orders = round_orders(len(names))
     gc_was_enabled = gc.isenabled()
     try:
         for r in range(reps):
             gc.collect()
             gc.disable()  # a collection inside one method's sample would bias it alone
-            order = names[r % len(names) :] + names[: r % len(names)]
-            for name in order:
+            for name in (names[i] for i in orders[r % len(orders)]):
                 samples[name].append(_time_once(methods[name], number[name]))
             if gc_was_enabled:
                 gc.enable()

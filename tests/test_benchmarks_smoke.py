@@ -37,7 +37,7 @@ def test_harness_statistics_and_interleaving() -> None:
         min_sample_s=0.0,
     )
     assert set(out) == {"a", "b"} and all(s.n == 4 for s in out.values())
-    # Round robin with rotation: each round runs both, the first method alternates.
+    # Each round runs both, the first method alternates.
     timed = calls[2:]  # one warm-up call each (it also calibrates), then 4 rounds x 2
     assert len(timed) == 8 and timed.count("a") == timed.count("b") == 4
     assert timed[0] != timed[2]
@@ -46,6 +46,19 @@ def test_harness_statistics_and_interleaving() -> None:
     fast = harness.summarize([1.0, 10.0, 2.0], number=1)
     assert harness.paired_ratio(slow, fast) == 2.0
     assert harness.paired_ratio(None, fast) is None
+
+
+@pytest.mark.parametrize("count", [1, 2, 3, 4, 5, 8])
+def test_round_orders_balance_first_places_and_predecessors(count) -> None:
+    from collections import Counter
+
+    orders = harness.round_orders(count)
+    assert all(sorted(order) == list(range(count)) for order in orders)
+    firsts = Counter(order[0] for order in orders)
+    assert len(firsts) == count and len(set(firsts.values())) == 1
+    follows = Counter((a, b) for order in orders for a, b in zip(order, order[1:]))
+    pairs = count * (count - 1)
+    assert len(follows) == pairs and len(set(follows.values())) <= 1
 
 
 def test_peak_memory_counts_a_known_allocation() -> None:
