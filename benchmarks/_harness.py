@@ -4,11 +4,12 @@ Timing is *interleaved*: every repetition runs each method once, in an order tha
 from one round to the next (:func:`round_orders`: each method starts as often as any
 other, and follows each other method as often). On a shared machine the load then falls
 on all methods alike, so the ratios between them stay meaningful even when the absolute
-times drift; and no method always runs right after the same one, whose freed buffers the
-allocator may have returned to the system (measured: the method after ``torch.sparse CSR
-x2`` in ``propagation.py``'s B = 1024 forward paid 30-40 % for re-faulting them, whichever
-it was, under a plain rotation, which keeps each method's predecessor). Each sample repeats its method ``number`` times, chosen so one
-sample lasts at least ``min_sample_s`` (the clock's resolution and Python's overhead
+times drift; and no method always runs right after the same one, whose working set
+may have evicted the next one's inputs from the caches (measured: under a plain
+rotation, which keeps each method's predecessor, the method after ``torch.sparse CSR x2``
+in ``propagation.py``'s B = 1024 forward read 30-40 % slower, whichever it was). Each
+sample repeats its method ``number`` times, chosen so one sample lasts at least
+``min_sample_s`` (the clock's resolution and Python's overhead
 then do not matter), and reports the time per call.
 
 Peak memory is read from the torch profiler's allocator events (``profile_memory=True``):

@@ -56,7 +56,7 @@ def test_round_orders_balance_first_places_and_predecessors(count) -> None:
     assert all(sorted(order) == list(range(count)) for order in orders)
     firsts = Counter(order[0] for order in orders)
     assert len(firsts) == count and len(set(firsts.values())) == 1
-    follows = Counter((a, b) for order in orders for a, b in zip(order, order[1:]))
+    follows = Counter((a, b) for order in orders for a, b in zip(order, order[1:], strict=False))
     pairs = count * (count - 1)
     assert len(follows) == pairs and len(set(follows.values())) <= 1
 
