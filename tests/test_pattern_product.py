@@ -92,6 +92,16 @@ def test_a_non_finite_value_reaches_only_the_rows_the_matrix_links_it_to(isa, ba
     assert torch.equal(reached, expected)
 
 
+def test_a_strided_x_is_read_as_its_values():
+    generator = torch.Generator().manual_seed(5)
+    matrix = random_sparse(6, 0.4, torch.float64, generator)
+    base = torch.randn(6, 4, 9, generator=generator, dtype=torch.float64)
+    x = base.transpose(0, 1)[:, :, ::2]  # [4, 6, 5], no unit stride anywhere
+    assert not x.is_contiguous()
+    out = torch.ops.graphkan.pattern_product(*csr(matrix), x)
+    np.testing.assert_allclose(out.numpy(), reference(matrix, x), rtol=1e-12, atol=1e-12)
+
+
 def test_empty_shapes():
     matrix = torch.eye(3)
     for x in (torch.randn(3, 0), torch.randn(0, 3, 5)):

@@ -145,7 +145,10 @@ def _csr_of_nonzeros(matrix: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 def _pattern_of(dense: Tensor) -> _Pattern | None:
     """The CSR operands of the kernel product for ``dense``, or ``None`` where it does not
     apply: no kernels, not CPU float32 / float64, traced code, or more than
-    ``PATTERN_MAX_FILL`` of ``P`` non-zero (there torch.matmul is faster)."""
+    ``PATTERN_MAX_FILL`` of ``P`` non-zero (there torch.matmul is faster). Kept with the
+    operator: two CSR copies of 12 bytes per float32 non-zero (16 in float64), beside
+    ``P``'s 4 (8) per entry, so at most 3x ``P``'s memory at the threshold; a skeleton's
+    16 x 16 ``P`` costs about 4 KB."""
     if (
         dense.device.type != "cpu"
         or dense.dtype not in (torch.float32, torch.float64)
