@@ -148,7 +148,7 @@ def _pattern_of(dense: Tensor) -> _Pattern | None:
     ``PATTERN_MAX_FILL`` of ``P`` non-zero (there torch.matmul is faster). Kept with the
     operator: two CSR copies of 12 bytes per float32 non-zero (16 in float64), beside
     ``P``'s 4 (8) per entry, so at most 3x ``P``'s memory at the threshold; a skeleton's
-    16 x 16 ``P`` costs about 4 KB."""
+    16 x 16 ``P`` (74 non-zeros) costs about 2 KB."""
     if (
         dense.device.type != "cpu"
         or dense.dtype not in (torch.float32, torch.float64)
