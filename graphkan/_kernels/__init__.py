@@ -226,6 +226,12 @@ def _load() -> bool:
     return _origin is not None
 
 
+def computes_for(t: Tensor) -> bool:
+    """Whether the operators compute for tensors like ``t``: CPU float32 / float64, with the
+    kernels loaded (half precision and other devices take the torch path)."""
+    return t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64) and available()
+
+
 def available() -> bool:
     """Whether the fused kernels are loaded (loads them on the first eager call)."""
     if _origin is not None:

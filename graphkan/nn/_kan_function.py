@@ -37,13 +37,7 @@ from graphkan.functional.bspline import basis_and_derivative
 
 
 def _use_kernels(x: Tensor, spec: KernelSpec) -> bool:
-    # The kernels are CPU code for float32 and float64; half precision takes the torch path.
-    return (
-        x.device.type == "cpu"
-        and x.dtype in (torch.float32, torch.float64)
-        and _kernels.available()
-        and spec.order <= _kernels.max_order()
-    )
+    return _kernels.computes_for(x) and spec.order <= _kernels.max_order()
 
 
 def _clamped(x: Tensor, grid: Tensor, spec: KernelSpec) -> Tensor:

@@ -150,12 +150,10 @@ def _pattern_of(dense: Tensor) -> _Pattern | None:
     ``P``'s 4 (8) per entry, so at most 3x ``P``'s memory at the threshold; a skeleton's
     16 x 16 ``P`` (74 non-zeros) costs about 2 KB."""
     if (
-        dense.device.type != "cpu"
-        or dense.dtype not in (torch.float32, torch.float64)
-        or torch.compiler.is_compiling()
+        torch.compiler.is_compiling()
         or torch.jit.is_tracing()
         or torch._C._functorch.is_functorch_wrapped_tensor(dense)
-        or not _kernels.available()
+        or not _kernels.computes_for(dense)
     ):
         return None
     constant = dense.detach()
@@ -167,13 +165,13 @@ def _pattern_of(dense: Tensor) -> _Pattern | None:
 class _DenseProduct(torch.autograd.Function):
     """``P @ x`` whose backward keeps each graph's gradients to itself.
 
-    The dense product multiplies every zero of ``P`` too, so a NaN or inf in the incoming
-    gradient of one graph (one component of a batch) would reach every node through
-    ``0 * inf``. While the gradient is finite the backward is the plain one; otherwise
-    the gradient of ``x`` is taken through the edge list (the sparse method's sums) and
-    that of ``P`` is kept to ``P``'s own non-zero pattern, so nothing crosses between
-    components. A product whose backward runs had a finite ``x`` (the caller redoes one
-    that met a non-finite ``x`` on the edge list and drops it).
+    With ``pattern`` both products go over ``P``'s non-zeros only (the kernel), and
+    nothing can cross between components. Without it, ``torch.matmul`` multiplies every
+    zero of ``P`` too, so a NaN or inf in the incoming gradient of one graph (one
+    component of a batch) would reach every node through ``0 * inf``: while the gradient
+    is finite the backward is the plain one, otherwise the gradient of ``x`` is taken
+    through the edge list (the sparse method's sums). The gradient of ``P`` is kept to
+    ``P``'s own non-zero pattern when it met a non-finite value, on both routes.
     """
 
     @staticmethod
@@ -191,9 +189,6 @@ class _DenseProduct(torch.autograd.Function):
         dense, x = ctx.saved_tensors
         need_dense, need_x = ctx.needs_input_grad[:2]
         grad_dense = grad_x = None
-        # Each product is checked after it is made (a NaN or inf in ``grad`` reaches the
-        # first row of P^T grad, and every entry of its row of grad x^T), and redone on the
-        # edge list or masked to P's pattern only when it met one: the rare case pays.
         graph, pattern = ctx.graph, ctx.pattern
         # The kernel has no derivative of its own: backward(create_graph=True) (grad mode
         # on here) takes the differentiable product.
@@ -201,6 +196,8 @@ class _DenseProduct(torch.autograd.Function):
             # P^T's non-zeros only: nothing crosses, nothing to check.
             grad_x = torch.ops.graphkan.pattern_product(*pattern.transposed, grad)
         elif need_x:
+            # Checked after it is made (a NaN or inf in ``grad`` reaches the first row of
+            # P^T grad) and redone on the edge list only when it met one: the rare case pays.
             grad_x = torch.matmul(dense.mT, grad)
             if not _product_finite(grad_x):
                 constant = graph._replace(weight=graph.weight.detach())
@@ -681,17 +678,16 @@ class SpectralModulation(MessagePassing):
         ):
             return torch.matmul(dense, x)
         if pattern is not None and x.dtype != dense.dtype:
-            pattern = None
+            pattern = None  # cached=True reused for another dtype: torch.matmul's own error
         if torch.is_grad_enabled() and (x.requires_grad or dense.requires_grad):
             product = _DenseProduct.apply(dense, x, graph, self.s, pattern)
-            if pattern is not None:
-                return product
         elif pattern is not None:
-            return torch.ops.graphkan.pattern_product(*pattern.forward, x)
+            product = torch.ops.graphkan.pattern_product(*pattern.forward, x)
         else:
             product = torch.matmul(dense, x)
-        # The check reads the product's first row, not all of x (see _product_finite).
-        if _product_finite(product):
+        # The kernel never mixes; torch.matmul's product is checked by its first row, not
+        # by a pass over all of x (see _product_finite).
+        if pattern is not None or _product_finite(product):
             return product
         return _edge_list_propagation(graph, x, self.s)
 
